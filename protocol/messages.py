@@ -1,0 +1,90 @@
+"""Agent-to-agent messages as plain, immutable Python values.
+
+These are what the algorithms in ``services`` produce and consume. ``protocol``
+turns them into MAVLink 2 frames (``protocol.codec``) and back; nothing here
+knows about bytes, sockets or clocks.
+
+Coordinates are 0-indexed grid cells ``(x, y)`` with ``(0, 0)`` the lower-left
+cell (ROS map_server convention). User-facing text (configs, result.json, CLI)
+uses the paper's 1-indexed cells; the conversion happens only at those edges.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+Cell = tuple[int, int]
+"""A grid cell ``(x, y)``, 0-indexed."""
+
+CellValue = tuple[int, int, int]
+"""A transmitted cell ``(o, x, y)``: occupancy then coordinates, as in the paper."""
+
+
+@dataclass(frozen=True, slots=True)
+class PathRequest:
+    """A seeker's request to the supporter (Section III-B).
+
+    ``waypoints`` is the path data rho(pi_hat, m) of eq. (5), ordered from the
+    seeker's position towards its goal; ``epsilon`` is eq. (6).
+    """
+
+    seeker: int
+    step: int
+    epsilon: float
+    goal: Cell
+    waypoints: tuple[Cell, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class MapCells:
+    """Map cells the supporter sends to one seeker in one period.
+
+    Each cell costs ``b0`` bits on the paper's accounting. ``seq`` numbers the
+    map-cell messages to one seeker (used by the reliable-delivery layer).
+    """
+
+    seeker: int
+    step: int
+    b0: int
+    cells: tuple[CellValue, ...]
+    seq: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SensorPatch:
+    """A vehicle's sensor output: the occupancy of its n x n window.
+
+    The window is clipped to the map: ``(x0, y0)`` is its lower-left cell and
+    ``values`` holds ``width * height`` occupancy values row by row, bottom row
+    first (index ``(y - y0) * width + (x - x0)``).
+    """
+
+    agent: int
+    step: int
+    x0: int
+    y0: int
+    width: int
+    height: int
+    values: tuple[int, ...]
+
+    def cells(self) -> list[CellValue]:
+        """The patch as ``(o, x, y)`` tuples, row-major from the lower-left."""
+        return [
+            (self.values[j * self.width + i], self.x0 + i, self.y0 + j)
+            for j in range(self.height)
+            for i in range(self.width)
+        ]
+
+
+@dataclass(frozen=True, slots=True)
+class StepTick:
+    """The lockstep clock: step ``step`` begins (sent by the clock owner)."""
+
+    step: int
+
+
+@dataclass(frozen=True, slots=True)
+class StepDone:
+    """An agent reports it has finished its part of step ``step``."""
+
+    agent: int
+    step: int

@@ -1,0 +1,56 @@
+"""The ``flysend`` command line.
+
+Each sub-command lives in the module that owns it and registers itself through
+a ``register(subparsers)`` function; this module only wires them together and
+turns :class:`protocol.errors.UserError` into a one-line error and exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# module path -> its register() adds one or more sub-commands.
+COMMAND_MODULES = [
+    "services.cmd_run",
+    "protocol.logcli",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="flysend",
+        description="Communication-aware aerial support for ground robots "
+        "(reference implementation of 'Where to Fly, What to Send').",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # not written yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from protocol.errors import UserError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except UserError as exc:
+        print(f"flysend: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("flysend: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
