@@ -1,0 +1,219 @@
+"""Scenario configs: one YAML file names the map and holds every parameter.
+
+Layout (every key validated; unknown keys are errors)::
+
+    map: maps/terrain32.yaml      # ROS map_server YAML, relative to this file
+    params: {...}                 # services.params.Params; defaults = the paper's box
+    team:                         # the paper's 1-indexed (x, y) cells
+      supporter: [8, 8]
+      seekers:
+        - {start: [17, 28], goal: [20, 13]}
+    sim:
+      max_steps: null             # null = 4 * W * H
+      budget_cells: 27            # default budget when the CLI gives none
+      trial_min_distance: null    # null = half the map side
+      seed: 0                     # base seed of the random trial teams
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from protocol.errors import ConfigError, UserError
+from services.params import Params
+
+TOP_KEYS = {"map", "params", "team", "sim", "name"}
+SIM_KEYS = {"max_steps", "budget_cells", "trial_min_distance", "seed"}
+
+FRAMEWORKS = {
+    # name: (policy, exploration)
+    "ui": ("none", "default"),
+    "fi0": ("fi", "default"),
+    "fi1": ("fi", "utility"),
+    "milp0": ("milp", "default"),
+    "milp1": ("milp", "utility"),
+}
+FRAMEWORK_LABELS = {"ui": "UI", "fi0": "FI₀", "fi1": "FI₁", "milp0": "MILP₀", "milp1": "MILP₁"}
+
+
+@dataclass
+class Team:
+    """0-indexed cells; seekers are numbered 1..r as in the paper."""
+
+    supporter: tuple[int, int]
+    seekers: list[tuple[tuple[int, int], tuple[int, int]]]  # (start, goal)
+
+
+@dataclass
+class SimSettings:
+    max_steps: int | None = None
+    budget_cells: int = 27
+    trial_min_distance: int | None = None
+    seed: int = 0
+
+
+@dataclass
+class Scenario:
+    name: str
+    map_path: Path
+    occ: np.ndarray
+    params: Params
+    team: Team
+    sim: SimSettings
+    config_path: Path | None = None
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def width(self) -> int:
+        return int(self.occ.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.occ.shape[0])
+
+    @property
+    def max_steps(self) -> int:
+        return self.sim.max_steps or 4 * self.width * self.height
+
+
+def default_b0(width: int, height: int, phi_max: int) -> int:
+    """Bits of an occupancy value plus twice the bits of a coordinate (17 on 32x32)."""
+    occ_bits = max(1, math.ceil(math.log2(phi_max + 1)))
+    coord_bits = max(1, math.ceil(math.log2(max(width, height))))
+    return occ_bits + 2 * coord_bits
+
+
+def scenario_b0(sc: Scenario) -> int:
+    minimum = default_b0(sc.width, sc.height, sc.params.phi_max)
+    if sc.params.b0_bits is None:
+        return minimum
+    if sc.params.b0_bits < minimum:
+        raise ConfigError(f"params.b0_bits: {sc.params.b0_bits} bits cannot hold a cell of this map "
+                          f"(needs at least {minimum})")
+    return sc.params.b0_bits
+
+
+def _cell(value: Any, where: str) -> tuple[int, int]:
+    if (not isinstance(value, (list, tuple)) or len(value) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+        raise ConfigError(f"{where}: must be a pair of integers [x, y] (got {value!r})")
+    return int(value[0]), int(value[1])
+
+
+def parse_team(data: Any, where: str = "team") -> tuple[tuple[int, int], list[tuple[tuple[int, int], tuple[int, int]]]]:
+    """Parse a 1-indexed team mapping (still 1-indexed)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: must be a mapping with 'supporter' and 'seekers'")
+    extra = sorted(set(data) - {"supporter", "seekers"})
+    if extra:
+        raise ConfigError(f"{where}: unknown key {extra[0]!r}")
+    if "supporter" not in data or "seekers" not in data:
+        raise ConfigError(f"{where}: needs 'supporter' and 'seekers'")
+    sup = _cell(data["supporter"], f"{where}.supporter")
+    seekers = data["seekers"]
+    if not isinstance(seekers, list) or not seekers:
+        raise ConfigError(f"{where}.seekers: must be a non-empty list")
+    out = []
+    for i, s in enumerate(seekers, 1):
+        w = f"{where}.seekers[{i}]"
+        if not isinstance(s, dict) or set(s) != {"start", "goal"}:
+            raise ConfigError(f"{w}: must be a mapping with exactly 'start' and 'goal'")
+        out.append((_cell(s["start"], f"{w}.start"), _cell(s["goal"], f"{w}.goal")))
+    return sup, out
+
+
+def check_team(team: Team, occ: np.ndarray, phi_obs: int) -> None:
+    """Every cell on the map; seekers' starts and goals traversable (1-indexed in messages)."""
+    h, w = occ.shape
+
+    def on_map(c: tuple[int, int], what: str) -> None:
+        if not (0 <= c[0] < w and 0 <= c[1] < h):
+            raise ConfigError(f"team: {what} ({c[0] + 1}, {c[1] + 1}) is off the {w}x{h} map "
+                              f"(cells are 1-indexed, 1..{w} x 1..{h})")
+
+    on_map(team.supporter, "supporter")
+    for i, (s, g) in enumerate(team.seekers, 1):
+        for c, what in ((s, "start"), (g, "goal")):
+            on_map(c, f"seeker {i} {what}")
+            o = int(occ[c[1], c[0]])
+            if o > phi_obs:
+                raise ConfigError(f"team: seeker {i} {what} ({c[0] + 1}, {c[1] + 1}) is on an obstacle "
+                                  f"(occupancy {o} > phi_obs {phi_obs})")
+
+
+def load_config(path: str | Path, map_override: str | Path | None = None) -> Scenario:
+    from sim_vehicles.mapio import load_map
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"{path}: not valid YAML{at}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: must be a YAML mapping")
+    unknown = sorted(set(data) - TOP_KEYS)
+    if unknown:
+        raise ConfigError(f"{path}: unknown key {unknown[0]!r} (known: {', '.join(sorted(TOP_KEYS))})")
+    try:
+        if map_override is not None:
+            map_path = Path(map_override)
+        else:
+            if "map" not in data or not isinstance(data["map"], str):
+                raise ConfigError("map: must name a map_server YAML file")
+            map_path = (path.parent / data["map"]).resolve()
+        grid = load_map(map_path)
+        occ = np.asarray(grid.occ)
+        if (occ < 0).any():
+            n = int((occ < 0).sum())
+            raise UserError(f"{map_path}: {n} unknown cells; a world map must be fully known")
+        params = Params.from_mapping(data.get("params"))
+        if occ.max() > params.phi_max:
+            raise ConfigError(f"params.phi_max: map {map_path} has occupancy {int(occ.max())} > phi_max {params.phi_max}")
+        if max(params.n_h, params.n_s) > max(occ.shape):
+            raise ConfigError(f"params.n_h: a {params.n_h}-cell window is larger than the "
+                              f"{occ.shape[1]}x{occ.shape[0]} map")
+        sim_data = data.get("sim") or {}
+        if not isinstance(sim_data, dict):
+            raise ConfigError("sim: must be a mapping")
+        bad = sorted(set(sim_data) - SIM_KEYS)
+        if bad:
+            raise ConfigError(f"sim: unknown key {bad[0]!r} (known: {', '.join(sorted(SIM_KEYS))})")
+        sim = SimSettings(**sim_data)
+        for k in ("max_steps", "trial_min_distance"):
+            v = getattr(sim, k)
+            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
+                raise ConfigError(f"sim.{k}: must be a positive integer or null (got {v!r})")
+        if not isinstance(sim.budget_cells, int) or isinstance(sim.budget_cells, bool) or sim.budget_cells < 0:
+            raise ConfigError(f"sim.budget_cells: must be an integer >= 0 (got {sim.budget_cells!r})")
+        if not isinstance(sim.seed, int) or isinstance(sim.seed, bool) or sim.seed < 0:
+            raise ConfigError(f"sim.seed: must be an integer >= 0 (got {sim.seed!r})")
+        if "team" not in data:
+            raise ConfigError("team: missing (supporter and seekers, 1-indexed)")
+        sup, seekers = parse_team(data["team"])
+        team = Team((sup[0] - 1, sup[1] - 1), [((s[0] - 1, s[1] - 1), (g[0] - 1, g[1] - 1)) for s, g in seekers])
+        check_team(team, occ, params.phi_obs)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    name = data.get("name") or path.stem
+    return Scenario(str(name), map_path, occ.astype(np.int16), params, team, sim, path, data)
+
+
+def trial_team(sc: Scenario, trial: int, seed: int | None = None) -> Team:
+    """The trial-th seeded random team: same for every framework and budget."""
+    from sim_vehicles.teams import random_team
+
+    if trial < 0:
+        raise UserError(f"--trial: must be >= 0 (got {trial})")
+    team = random_team(sc.occ, len(sc.team.seekers), trial,
+                       base_seed=sc.sim.seed if seed is None else seed,
+                       phi_obs=sc.params.phi_obs, min_distance=sc.sim.trial_min_distance)
+    return Team(tuple(team["supporter"]), [(tuple(s["start"]), tuple(s["goal"])) for s in team["seekers"]])

@@ -1,0 +1,75 @@
+"""Figures: simulation frames in the style of the paper's Figures 8-9."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import to_rgb  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+
+SEEKER_COLOURS = ["blue", "lightseagreen", "darkviolet", "darkorange", "crimson", "olive",
+                  "teal", "goldenrod", "slateblue", "deeppink"]
+UNKNOWN = to_rgb("slategray")
+OBSTACLE = to_rgb("sandybrown")
+
+
+def _map_rgb(belief: np.ndarray, known: np.ndarray, phi_obs: int, phi_max: int) -> np.ndarray:
+    grey = 1.0 - np.clip(belief.astype(float) / max(phi_max, 1), 0, 1) * 0.85
+    rgb = np.repeat(grey[..., None], 3, axis=2)
+    rgb[known & (belief > phi_obs)] = OBSTACLE
+    rgb[~known] = UNKNOWN
+    return rgb
+
+
+def draw_frames(rows: Sequence[tuple[str, object]], out_path: str | Path, *, phi_obs: int = 50,
+                phi_max: int = 100, title: str | None = None) -> Path:
+    """One row per run, one column per seeker: the seeker's final map.
+
+    Each panel shows the seeker's belief (unknown slate-grey, obstacles
+    sandy-brown), the cells it sensed itself shaded in its colour, the cells
+    the supporter transmitted edged in red, its start in magenta, its goal as a
+    star and its path as a line. ``rows`` pairs a label with a RunResult.
+    """
+    n_rows = len(rows)
+    n_cols = max(len(r.seekers) for _, r in rows)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.2 * n_cols, 3.2 * n_rows), squeeze=False)
+    for i, (label, res) in enumerate(rows):
+        for j in range(n_cols):
+            ax = axes[i][j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j >= len(res.seekers):
+                ax.axis("off")
+                continue
+            s = res.seekers[j]
+            colour = to_rgb(SEEKER_COLOURS[j % len(SEEKER_COLOURS)])
+            rgb = _map_rgb(s.belief, s.known, phi_obs, phi_max)
+            shade = s.sensed
+            rgb[shade] = 0.65 * rgb[shade] + 0.35 * np.array(colour)
+            h, w = s.belief.shape
+            ax.imshow(rgb, origin="lower", extent=(-0.5, w - 0.5, -0.5, h - 0.5), interpolation="nearest")
+            ys, xs = np.nonzero(s.received)
+            for x, y in zip(xs, ys):
+                ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor="red", linewidth=0.6))
+            ax.add_patch(Rectangle((s.start[0] - 0.5, s.start[1] - 0.5), 1, 1, color="magenta"))
+            tx = [c[0] for c in s.trajectory]
+            ty = [c[1] for c in s.trajectory]
+            ax.plot(tx, ty, color=colour, linewidth=1.6)
+            ax.plot([s.goal[0]], [s.goal[1]], marker="*", color="gold", markeredgecolor="black", markersize=11)
+            status = "" if s.reached else " (not reached)"
+            ax.set_title(f"Seeker {s.id}: cost {s.cost:.1f}{status}", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f"{label}\n{res.cells_sent} cells sent", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path

@@ -1,0 +1,110 @@
+"""Parameters of the framework, with the paper's defaults.
+
+Every default comes from the paper's "Simulation Parameters" box (Section IV)
+unless marked otherwise; where the paper is silent the choice and its reason
+are written here once and in ``docs/decisions.md``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from protocol.errors import ConfigError
+
+ROI_ORDERS = ("increasing", "decreasing")
+
+
+@dataclass(frozen=True)
+class Params:
+    # --- the paper's parameter box ---
+    phi_min: int = 0
+    phi_max: int = 100
+    phi_obs: int = 50
+    phi_u: int = 50
+    m: int = 3
+    """Path sampling interval of eq. (5)."""
+    n_s: int = 3
+    """Seeker sensing window (n_s x n_s)."""
+    n_h: int = 7
+    """Supporter sensing window; 7 for maze30/terrain32, 15 for terrain64."""
+    w1: float = 0.4
+    w2: float = 0.6
+    beta: float = 1.0
+    alpha: float = 1000.0
+    T: int = 1
+    """Transmission period in steps."""
+    # --- not stated by the paper (see docs/decisions.md) ---
+    lambda1: float = 1.0
+    """Lateral edge cost of eqs. (1)-(2). Unstated in the paper: 1 keeps free
+    cells (o = 0) at a positive cost so planners prefer fewer steps, and leaves
+    costs dominated by occupancy as the paper's Table 1 numbers are."""
+    sigma: float = 3.0
+    """RoI width of eq. (13), in cells. Unstated in the paper: equal to the
+    way-point spacing m, so the Gaussians of consecutive way-points overlap into
+    one corridor along the seeker's path."""
+    roi_weight_order: str = "increasing"
+    """alpha_q = alpha*k ('increasing', the paper's formula) or alpha*(K-k+1)
+    ('decreasing', what the paper's prose says). The formula wins by default."""
+    b_min_scale: float = 1.0
+    """b_min = b_min_scale * eps * B / |R| (the paper: 1)."""
+    b0_bits: int | None = None
+    """Bits per transmitted cell; None = occupancy bits + 2 x coordinate bits."""
+
+    def validate(self) -> "Params":
+        def bad(name: str, why: str) -> ConfigError:
+            return ConfigError(f"params.{name}: {why} (got {getattr(self, name)!r})")
+
+        for name in ("phi_min", "phi_max", "phi_obs", "phi_u", "m", "n_s", "n_h", "T"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise bad(name, "must be an integer")
+        for name in ("w1", "w2", "beta", "alpha", "lambda1", "sigma", "b_min_scale"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise bad(name, "must be a finite number")
+        if not 0 <= self.phi_min < self.phi_max <= 255:
+            raise bad("phi_max", "need 0 <= phi_min < phi_max <= 255")
+        if not self.phi_min <= self.phi_obs <= self.phi_max:
+            raise bad("phi_obs", "must lie in [phi_min, phi_max]")
+        if not self.phi_min <= self.phi_u <= self.phi_obs:
+            raise bad("phi_u", "must lie in [phi_min, phi_obs] (unknown cells are optimistic)")
+        if self.m < 1:
+            raise bad("m", "must be >= 1")
+        for name in ("n_s", "n_h"):
+            v = getattr(self, name)
+            if v < 1 or v % 2 == 0:
+                raise bad(name, "must be a positive odd integer (a window centred on the agent)")
+        if self.T < 1:
+            raise bad("T", "must be >= 1 step")
+        for name in ("w1", "w2", "alpha", "b_min_scale"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+        if self.beta <= 0:
+            raise bad("beta", "must be > 0 (baseline interest)")
+        if self.lambda1 <= 0:
+            raise bad("lambda1", "must be > 0")
+        if self.sigma <= 0:
+            raise bad("sigma", "must be > 0")
+        if self.roi_weight_order not in ROI_ORDERS:
+            raise bad("roi_weight_order", f"must be one of {', '.join(ROI_ORDERS)}")
+        if self.b0_bits is not None and (not isinstance(self.b0_bits, int) or self.b0_bits < 1):
+            raise bad("b0_bits", "must be a positive integer or omitted")
+        return self
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any] | None, where: str = "params") -> "Params":
+        data = dict(data or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
+        # YAML gives 7 and 7.0 alike; keep ints where the field is an int.
+        for f in fields(cls):
+            if f.name in data and f.type in ("int", "int | None") and isinstance(data[f.name], float):
+                if data[f.name].is_integer():
+                    data[f.name] = int(data[f.name])
+        return replace(cls(), **data).validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}

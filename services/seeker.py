@@ -1,0 +1,147 @@
+"""A seeker (UGV): its belief map, its estimated path and its requests (Section III-B).
+
+Pure state: the simulator or the seeker service feeds it observations and
+received cells, asks it for a request and for its next move, and tells it
+where the vehicle ended up.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.messages import Cell, CellValue, PathRequest
+from services.params import Params
+from services.planning import plan_seeker, seeker_step_costs
+
+
+def path_data(path: list[Cell], known: np.ndarray, m: int) -> list[Cell]:
+    """Path data rho(pi_hat, m), eq. (5).
+
+    ``path`` is pi_hat = (p(t), ..., p(t + l)); the way-points are
+    ``p(t + m k)`` for ``k = 1 .. floor(l / m)``, minus the cells the seeker
+    already knows, in order from the seeker towards its goal.
+    """
+    ell = len(path) - 1
+    out = []
+    for k in range(1, ell // m + 1):
+        x, y = path[m * k]
+        if not known[y, x]:
+            out.append((x, y))
+    return out
+
+
+def path_uncertainty(path: list[Cell], known: np.ndarray) -> float:
+    """Path uncertainty epsilon, eq. (6): the fraction of pi_hat in unexplored cells."""
+    if not path:
+        return 0.0
+    unknown = sum(1 for (x, y) in path if not known[y, x])
+    return unknown / len(path)
+
+
+@dataclass
+class Plan:
+    path: list[Cell]
+    epsilon: float
+    waypoints: list[Cell]
+
+
+@dataclass
+class Seeker:
+    sid: int
+    start: Cell
+    goal: Cell
+    shape: tuple[int, int]  # (H, W)
+    params: Params
+    pos: Cell = field(init=False)
+    belief: np.ndarray = field(init=False, repr=False)
+    known: np.ndarray = field(init=False, repr=False)
+    sensed: np.ndarray = field(init=False, repr=False)
+    received: np.ndarray = field(init=False, repr=False)
+    trajectory: list[Cell] = field(init=False)
+    cells_received: int = field(init=False, default=0)
+    _plan: Plan | None = field(init=False, default=None, repr=False)
+    _plan_key: tuple | None = field(init=False, default=None, repr=False)
+    _version: int = field(init=False, default=0, repr=False)
+
+    def __post_init__(self) -> None:
+        self.pos = self.start
+        self.belief = np.zeros(self.shape, dtype=np.int16)
+        self.known = np.zeros(self.shape, dtype=bool)
+        self.sensed = np.zeros(self.shape, dtype=bool)
+        self.received = np.zeros(self.shape, dtype=bool)
+        self.trajectory = [self.start]
+
+    @property
+    def arrived(self) -> bool:
+        return self.pos == self.goal
+
+    def _merge(self, cells: Iterable[CellValue], mask: np.ndarray) -> int:
+        h, w = self.shape
+        changed = 0
+        for o, x, y in cells:
+            if not (0 <= x < w and 0 <= y < h):
+                continue
+            mask[y, x] = True
+            if not self.known[y, x] or self.belief[y, x] != o:
+                self.known[y, x] = True
+                self.belief[y, x] = o
+                changed += 1
+        if changed:
+            self._version += 1
+        return changed
+
+    def observe(self, cells: Iterable[CellValue]) -> None:
+        """Merge the seeker's own n_s x n_s sensing."""
+        self._merge(cells, self.sensed)
+
+    def receive(self, cells: Iterable[CellValue]) -> None:
+        """Merge cells sent by the supporter; they count as known (Section III-B)."""
+        cells = list(cells)
+        self.cells_received += len(cells)
+        self._merge(cells, self.received)
+
+    def plan(self) -> Plan:
+        """The estimated optimal path pi_hat (eq. 4 on the belief), with eps and rho."""
+        key = (self.pos, self._version)
+        if self._plan is not None and self._plan_key == key:
+            return self._plan
+        p = self.params
+        costs = seeker_step_costs(self.belief, self.known, p.phi_obs, p.phi_u, p.lambda1)
+        path = plan_seeker(costs, self.pos, self.goal, p.lambda1)
+        if path is None:
+            # Unknown cells are optimistic, so this means the goal is walled in
+            # by known obstacles: there is nothing to plan towards.
+            path = [self.pos]
+        self._plan = Plan(path, path_uncertainty(path, self.known), path_data(path, self.known, p.m))
+        self._plan_key = key
+        return self._plan
+
+    def request(self, step: int) -> PathRequest:
+        plan = self.plan()
+        return PathRequest(self.sid, step, plan.epsilon, self.goal, tuple(plan.waypoints))
+
+    def next_cell(self) -> Cell | None:
+        """The next cell along the (re)planned path, or None when stuck or arrived."""
+        if self.arrived:
+            return None
+        path = self.plan().path
+        return path[1] if len(path) > 1 else None
+
+    def moved(self, pos: Cell) -> None:
+        self.pos = pos
+        self.trajectory.append(pos)
+
+    def blocked(self, cell: Cell, occupancy: int) -> None:
+        """The vehicle refused to enter ``cell``: it is an obstacle."""
+        self._merge([(occupancy, cell[0], cell[1])], self.sensed)
+
+    def travelled_cost(self) -> float:
+        """Eq. (3) over the trajectory, with the occupancy the seeker sensed on the way."""
+        p = self.params
+        total = 0.0
+        for a, b in zip(self.trajectory, self.trajectory[1:]):
+            if a != b:
+                total += float(self.belief[b[1], b[0]]) + p.lambda1
+        return total

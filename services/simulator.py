@@ -1,0 +1,212 @@
+"""The lockstep in-process simulator.
+
+Step order (one step = one period unit; documented in docs/decisions.md):
+
+1. **sense** — the supporter senses its n_h x n_h window, every seeker its
+   n_s x n_s window, at their current cells (ground truth from the world);
+2. **arrive** — seekers standing on their goal leave the active set R_a(t);
+   the run ends when R_a is empty or the step limit is reached;
+3. **request** — every active seeker plans pi_hat on its belief (eq. 4) and,
+   when the framework uses requests (FI₁, MILP₀, MILP₁), sends
+   (eps, rho) of eqs. (5)-(6) to the supporter;
+4. **support** — the supporter decides where to fly (eqs. 8-12, index 1 only)
+   and what to send (FI: its current observation; MILP: eqs. 12-15), every T steps;
+5. **receive** — seekers merge the received cells (they count as known);
+6. **move** — each active seeker re-plans when its belief changed and moves
+   one cell (4-connected); then the supporter moves one cell (8-connected).
+
+Messages between agents go through a :class:`Transport`; the default passes the
+values directly, ``protocol`` transports carry them as MAVLink 2 frames.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from protocol.messages import Cell, MapCells, PathRequest
+from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
+from services.seeker import Seeker
+from services.supporter import Supporter
+from sim_vehicles.world import World
+
+SUPPORTER_ID = 0
+
+
+class Transport(Protocol):
+    """How messages travel between agents inside one process."""
+
+    def send_request(self, req: PathRequest) -> None: ...
+    def collect_requests(self, step: int) -> dict[int, PathRequest]: ...
+    def send_cells(self, msg: MapCells) -> None: ...
+    def collect_cells(self, seeker: int, step: int) -> list[MapCells]: ...
+
+
+class DirectTransport:
+    """Hands the value objects over unchanged (no bytes)."""
+
+    def __init__(self) -> None:
+        self._requests: dict[int, PathRequest] = {}
+        self._cells: dict[int, list[MapCells]] = {}
+
+    def send_request(self, req: PathRequest) -> None:
+        self._requests[req.seeker] = req
+
+    def collect_requests(self, step: int) -> dict[int, PathRequest]:
+        out, self._requests = self._requests, {}
+        return out
+
+    def send_cells(self, msg: MapCells) -> None:
+        self._cells.setdefault(msg.seeker, []).append(msg)
+
+    def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
+        return self._cells.pop(seeker, [])
+
+
+@dataclass
+class SeekerResult:
+    id: int
+    start: Cell
+    goal: Cell
+    reached: bool
+    cost: float
+    steps: int
+    cells_received: int
+    trajectory: list[Cell] = field(repr=False)
+    sensed: np.ndarray = field(repr=False)
+    received: np.ndarray = field(repr=False)
+    belief: np.ndarray = field(repr=False)
+    known: np.ndarray = field(repr=False)
+
+
+@dataclass
+class RunResult:
+    framework: str
+    budget_cells: int | None
+    b0_bits: int
+    map: str
+    trial: int | None
+    seekers: list[SeekerResult]
+    cells_sent: int
+    steps: int
+    supporter_trajectory: list[Cell] = field(repr=False)
+    wire_bytes: int | None = None
+    wall_s: float | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def total_cost(self) -> float:
+        return float(sum(s.cost for s in self.seekers))
+
+    @property
+    def bits_sent(self) -> int:
+        return self.cells_sent * self.b0_bits
+
+    @property
+    def all_reached(self) -> bool:
+        return all(s.reached for s in self.seekers)
+
+    def to_json(self) -> dict:
+        """result.json; cells are the paper's 1-indexed (x, y)."""
+        one = lambda c: [c[0] + 1, c[1] + 1]  # noqa: E731
+        budget_bits = None if self.budget_cells is None else self.budget_cells * self.b0_bits
+        out = {
+            "framework": self.framework,
+            "budget_cells": self.budget_cells,
+            "budget_bits": budget_bits,
+            "b0_bits": self.b0_bits,
+            "map": self.map,
+            "trial": self.trial,
+            "seekers": [
+                {"id": s.id, "start": one(s.start), "goal": one(s.goal), "reached": s.reached,
+                 "cost": round(s.cost, 6), "steps": s.steps, "cells_received": s.cells_received}
+                for s in self.seekers
+            ],
+            "total_cost": round(self.total_cost, 6),
+            "cells_sent": self.cells_sent,
+            "bits_sent": self.bits_sent,
+            "wire_bytes": self.wire_bytes,
+            "all_reached": self.all_reached,
+            "steps": self.steps,
+            "wall_s": self.wall_s,
+        }
+        out.update(self.extra)
+        return out
+
+
+def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None, *,
+                   team: Team | None = None, trial: int | None = None,
+                   transport: Transport | None = None,
+                   on_step: Callable[[int, dict], None] | None = None) -> RunResult:
+    """Run one scenario under one framework to the end (all arrived or the step limit)."""
+    if framework not in FRAMEWORKS:
+        raise ValueError(f"unknown framework {framework!r}")
+    policy, exploration = FRAMEWORKS[framework]
+    team = team or sc.team
+    p = sc.params
+    b0 = scenario_b0(sc)
+    world = World(sc.occ, p.phi_obs)
+    transport = transport or DirectTransport()
+    shape = sc.occ.shape
+    seekers = [Seeker(i, s, g, shape, p) for i, (s, g) in enumerate(team.seekers, 1)]
+    budget = budget_cells if policy == "milp" else None
+    supporter = Supporter(shape, team.supporter, p, [s.sid for s in seekers], exploration, policy,
+                          budget, b0) if policy != "none" else None
+    uses_requests = policy == "milp" or (policy == "fi" and exploration == "utility")
+    steps_taken = {s.sid: 0 for s in seekers}
+    step = 0
+    for step in range(sc.max_steps + 1):
+        # 1. sense
+        if supporter is not None:
+            supporter.observe(world.sense(SUPPORTER_ID, step, supporter.pos, p.n_h).cells())
+        for s in seekers:
+            if not s.arrived:
+                s.observe(world.sense(s.sid, step, s.pos, p.n_s).cells())
+        # 2. arrive
+        active = [s for s in seekers if not s.arrived]
+        # A seeker whose belief has no path to its goal stays stuck for good:
+        # unknown cells are already planned as traversable, so more knowledge
+        # can only remove paths. Stop when nobody can move any more.
+        if not active or step == sc.max_steps or all(s.next_cell() is None for s in active):
+            break
+        # 3. request
+        if supporter is not None and uses_requests:
+            for s in active:
+                transport.send_request(s.request(step))
+        # 4. support
+        if supporter is not None:
+            requests = transport.collect_requests(step) if uses_requests else {}
+            msgs, report = supporter.step(step, requests, [s.sid for s in active])
+            for m in msgs:
+                transport.send_cells(m)
+            # 5. receive
+            for s in active:
+                for m in transport.collect_cells(s.sid, step):
+                    s.receive(m.cells)
+        # 6. move
+        for s in active:
+            target = s.next_cell()
+            if target is None:
+                continue
+            new, ok = world.ground_move(s.pos, target)
+            if ok:
+                s.moved(new)
+                steps_taken[s.sid] += 1
+            else:
+                s.blocked(target, int(sc.occ[target[1], target[0]]))
+        if supporter is not None:
+            new, ok = world.air_move(supporter.pos, supporter.next_cell())
+            supporter.moved(new)
+        if on_step is not None:
+            on_step(step, {"active": len(active)})
+    results = [
+        SeekerResult(s.sid, s.start, s.goal, s.arrived, s.travelled_cost(), steps_taken[s.sid],
+                     s.cells_received, list(s.trajectory), s.sensed.copy(), s.received.copy(),
+                     s.belief.copy(), s.known.copy())
+        for s in seekers
+    ]
+    return RunResult(framework, budget, b0, sc.name, trial, results,
+                     supporter.cells_sent if supporter else 0, step,
+                     list(supporter.trajectory) if supporter else [team.supporter])

@@ -1,0 +1,174 @@
+"""The supporter (UAV): its map, where it flies and what it sends (Sections III-C to III-E).
+
+Pure state. Each step the caller feeds the supporter's own observation, then
+calls :meth:`Supporter.step` with the seekers' path requests; it returns the
+map-cell messages to send and the supporter then reports the next cell to fly.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.messages import Cell, CellValue, MapCells, PathRequest
+from services.allocation import allocate_bandwidth
+from services.exploration import ExplorationState, select_waypoints
+from services.params import Params
+from services.voi import informative_mask, region_of_interest, select_cells, transfer_map, value_of_information
+
+EXPLORATIONS = ("default", "utility")
+POLICIES = ("none", "fi", "milp")
+
+
+@dataclass
+class StepReport:
+    """What the supporter decided in one step (for logs, tests and figures)."""
+
+    step: int
+    chi_star_seeker: int | None = None
+    mode: str = "default"
+    allocation: dict[int, int] = field(default_factory=dict)
+    informative: dict[int, int] = field(default_factory=dict)
+
+
+@dataclass
+class Supporter:
+    shape: tuple[int, int]  # (H, W)
+    start: Cell
+    params: Params
+    seeker_ids: Sequence[int]
+    exploration: str = "utility"  # "default" (index 0) or "utility" (index 1)
+    policy: str = "milp"  # "none" (UI), "fi" or "milp"
+    budget_cells: int | None = None
+    b0: int = 17
+    pos: Cell = field(init=False)
+    known: np.ndarray = field(init=False, repr=False)
+    occ: np.ndarray = field(init=False, repr=False)
+    sent: dict[int, np.ndarray] = field(init=False, repr=False)
+    trajectory: list[Cell] = field(init=False)
+    cells_sent: int = field(init=False, default=0)
+    cells_sent_to: dict[int, int] = field(init=False)
+    last_observation: list[CellValue] = field(init=False, default_factory=list)
+    nav: ExplorationState = field(init=False, repr=False)
+    _seq: dict[int, int] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {self.exploration!r}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.policy == "milp" and (self.budget_cells is None or self.budget_cells < 0):
+            raise ValueError("the milp policy needs a budget_cells >= 0")
+        h, w = self.shape
+        self.pos = self.start
+        self.known = np.zeros(self.shape, dtype=bool)
+        self.occ = np.zeros(self.shape, dtype=np.int16)
+        self.sent = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
+        self.cells_sent_to = {sid: 0 for sid in self.seeker_ids}
+        self._seq = {sid: 0 for sid in self.seeker_ids}
+        self.trajectory = [self.start]
+        self.nav = ExplorationState(w, h, self.params.n_h, self.params.lambda1)
+
+    # -- sensing --------------------------------------------------------
+    def observe(self, cells: Iterable[CellValue]) -> None:
+        """Merge the supporter's n_h x n_h observation into M^h_e."""
+        obs = []
+        for o, x, y in cells:
+            self.known[y, x] = True
+            self.occ[y, x] = o
+            obs.append((o, x, y))
+        self.last_observation = obs
+
+    # -- one step -------------------------------------------------------
+    def step(self, step: int, requests: Mapping[int, PathRequest], active: Sequence[int]) -> tuple[list[MapCells], StepReport]:
+        """Decide where to fly next and what to send this step.
+
+        ``requests`` holds this step's path request of each active seeker that
+        sent one; ``active`` lists the seekers that have not reached their goal.
+        """
+        report = StepReport(step)
+        self._decide_motion(requests, active, report)
+        out: list[MapCells] = []
+        if self.policy != "none" and step % self.params.T == 0:
+            if self.policy == "fi":
+                out = self._send_fi(step, active)
+            else:
+                out = self._send_milp(step, requests, active, report)
+        report.mode = self.nav.mode
+        return out, report
+
+    def _decide_motion(self, requests: Mapping[int, PathRequest], active: Sequence[int], report: StepReport) -> None:
+        if self.exploration == "default":
+            self.nav.follow_default(self.pos)
+            return
+        chis: dict[int, list[Cell]] = {}
+        eps: dict[int, float] = {}
+        for sid in active:
+            req = requests.get(sid)
+            if req is None:
+                continue
+            # eq. (8): the way-points the supporter has not explored yet
+            chis[sid] = [q for q in req.waypoints if not self.known[q[1], q[0]]]
+            eps[sid] = req.epsilon
+        sid, chi_star = select_waypoints(chis, eps, self.pos, self.params.w1, self.params.w2)
+        report.chi_star_seeker = sid
+        self.nav.decide(chi_star, self.pos)
+
+    def _message(self, sid: int, step: int, cells: list[CellValue]) -> MapCells:
+        seq = self._seq[sid]
+        self._seq[sid] = (seq + 1) & 0xFFFF
+        self.cells_sent += len(cells)
+        self.cells_sent_to[sid] += len(cells)
+        return MapCells(sid, step, self.b0, tuple(cells), seq)
+
+    def _send_fi(self, step: int, active: Sequence[int]) -> list[MapCells]:
+        """FI baseline: the whole current observation to every active seeker, unbudgeted."""
+        if not self.last_observation:
+            return []
+        return [self._message(sid, step, list(self.last_observation)) for sid in active]
+
+    def _send_milp(self, step: int, requests: Mapping[int, PathRequest], active: Sequence[int],
+                   report: StepReport) -> list[MapCells]:
+        """VoI (eqs. 12-14), the MILP allocation (eq. 15) and the cell selection."""
+        p = self.params
+        sids = [sid for sid in active if sid in requests]
+        if not sids:
+            return []
+        vois = {}
+        counts = []
+        epsilons = []
+        for sid in sids:
+            req = requests[sid]
+            # Upsilon^s: the way-points the supporter has explored (footnote of eq. 13)
+            upsilon = [q for q in req.waypoints if self.known[q[1], q[0]]]
+            roi = region_of_interest(self.shape, upsilon, p.alpha, p.beta, p.sigma, p.roi_weight_order)
+            t_prev = transfer_map(self.sent[sid], self.occ, p.phi_u)
+            voi = value_of_information(roi, t_prev, self.occ, self.known)
+            vois[sid] = voi
+            counts.append(int(np.count_nonzero(informative_mask(voi))))
+            epsilons.append(float(req.epsilon))
+        budget = int(self.budget_cells or 0)
+        n_total = max(len(self.seeker_ids), 1)
+        min_cells = [p.b_min_scale * e * budget / n_total for e in epsilons]
+        alloc = allocate_bandwidth(epsilons, counts, budget, min_cells)
+        out = []
+        for sid, b, d in zip(sids, alloc, counts):
+            report.allocation[sid] = int(b)
+            report.informative[sid] = d
+            if b <= 0:
+                continue
+            chosen = select_cells(vois[sid], int(b))
+            cells = [(int(self.occ[y, x]), x, y) for (x, y) in chosen]
+            for _, x, y in cells:
+                self.sent[sid][y, x] = True  # X_T(t) = X_T(t-1) U X(t)
+            out.append(self._message(sid, step, cells))
+        return out
+
+    # -- motion ---------------------------------------------------------
+    def next_cell(self) -> Cell:
+        return self.nav.next_cell(self.pos)
+
+    def moved(self, pos: Cell) -> None:
+        self.pos = pos
+        self.trajectory.append(pos)
