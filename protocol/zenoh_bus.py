@@ -1,0 +1,176 @@
+"""The bus over Eclipse Zenoh (eclipse-zenoh 1.x): same frames, same keys as :class:`MemoryBus`.
+
+Publishers are declared once per key and cached, RELIABLE with congestion
+control BLOCK: map data must never be dropped silently, so a slow subscriber
+slows the publisher down instead. Zenoh calls subscription callbacks on its own
+threads; they only append to the :class:`~protocol.bus.Subscription` queue.
+
+Counting subscribers: a Zenoh publisher's matching status only says whether
+*some* subscriber matches. So that a publisher can wait for ``count`` of them,
+every subscription made through a :class:`ZenohBus` also declares a liveliness
+token ``flysend_bus/sub/<token>/<keyexpr>`` (see :mod:`protocol.keys`), and
+:meth:`ZenohBus.wait_for_subscribers` counts the tokens that intersect the key.
+"""
+from __future__ import annotations
+
+import itertools
+import threading
+import uuid
+
+import zenoh
+
+from protocol import keys
+from protocol.bus import Bus, BusClosed, BusTimeout, Subscription
+from protocol.errors import UserError
+from protocol.zenoh_config import ZenohEndpoint
+
+
+class ZenohOpenError(UserError):
+    """The Zenoh session could not be opened (e.g. no router at the connect endpoint)."""
+
+
+class ZenohBus(Bus):
+    """A :class:`~protocol.bus.Bus` on one Zenoh session.
+
+    ``ZenohBus(ZenohEndpoint.peer_listening(port))`` and
+    ``ZenohBus(ZenohEndpoint.peer_connecting(port))`` make two loopback peers;
+    use it as a context manager so the session is closed.
+    """
+
+    def __init__(self, endpoint: ZenohEndpoint | None = None, *, config: zenoh.Config | None = None):
+        self.endpoint = endpoint if endpoint is not None else ZenohEndpoint()
+        try:
+            self._session = zenoh.open(config if config is not None else self.endpoint.to_config())
+        except zenoh.ZError as exc:
+            raise ZenohOpenError(f"cannot open Zenoh session ({self.endpoint.describe()}): {exc}") from exc
+        self._lock = threading.Lock()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: dict[Subscription, tuple[object, object]] = {}
+        self._token_base = uuid.uuid4().hex[:16]
+        self._token_seq = itertools.count()
+        self._closed = False
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The underlying session (for diagnostics; do not close it directly)."""
+        return self._session
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            keys.check_key(key)
+            with self._lock:
+                if self._closed:
+                    raise BusClosed("publish on a closed ZenohBus")
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self._session.declare_publisher(
+                        key,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE,
+                    )
+                    self._pubs[key] = pub
+        return pub
+
+    def publish(self, key: str, frame: bytes) -> None:
+        if self._closed:
+            raise BusClosed("publish on a closed ZenohBus")
+        self._publisher(key).put(bytes(frame))
+
+    def subscribe(self, keyexpr: str) -> Subscription:
+        sub = Subscription(keyexpr, on_close=self._unsubscribe)
+        deliver = sub._deliver
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            deliver(str(sample.key_expr), sample.payload.to_bytes())
+
+        with self._lock:
+            if self._closed:
+                raise BusClosed("subscribe on a closed ZenohBus")
+            zsub = self._session.declare_subscriber(keyexpr, on_sample)
+            # Declared after the subscriber, so whoever sees the token can already reach it.
+            token_id = f"{self._token_base}-{next(self._token_seq)}"
+            token = self._session.liveliness().declare_token(keys.subscription_token_key(token_id, keyexpr))
+            self._subs[sub] = (zsub, token)
+        return sub
+
+    def _unsubscribe(self, sub: Subscription) -> None:
+        with self._lock:
+            entry = self._subs.pop(sub, None)
+        if entry is None:
+            return
+        zsub, token = entry
+        try:
+            token.undeclare()
+            zsub.undeclare()
+        except zenoh.ZError:
+            pass  # the session is already closed; nothing left to undeclare
+
+    def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
+        """Block until ``count`` subscriptions (in any process, this one included) match ``key``.
+
+        ``count == 1`` uses only the publisher's matching status, so any Zenoh
+        subscriber counts; larger counts also need that many flysend
+        subscription tokens. Raises :class:`~protocol.bus.BusTimeout`.
+        """
+        if count <= 0:
+            return
+        pub = self._publisher(key)
+        cond = threading.Condition()
+        state = {"matching": False}
+        tokens: set[str] = set()
+
+        def on_matching(status: zenoh.MatchingStatus) -> None:
+            with cond:
+                state["matching"] = status.matching
+                cond.notify_all()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            with cond:
+                name = str(sample.key_expr)
+                if sample.kind == zenoh.SampleKind.PUT:
+                    tokens.add(name)
+                else:
+                    tokens.discard(name)
+                cond.notify_all()
+
+        def ready() -> bool:
+            return self._closed or (state["matching"] and (count == 1 or len(tokens) >= count))
+
+        listener = pub.declare_matching_listener(on_matching)
+        token_sub = None
+        try:
+            if count > 1:
+                token_sub = self._session.liveliness().declare_subscriber(
+                    keys.subscription_token_query(key), on_token, history=True
+                )
+            with cond:
+                state["matching"] = state["matching"] or pub.matching_status.matching
+                ok = cond.wait_for(ready, timeout)
+        finally:
+            listener.undeclare()
+            if token_sub is not None:
+                token_sub.undeclare()
+        if self._closed:
+            raise BusClosed("wait_for_subscribers on a closed ZenohBus")
+        if not ok:
+            raise BusTimeout(
+                f"fewer than {count} subscribers on {key!r} after {timeout} s "
+                f"(matching={state['matching']}, flysend subscriptions seen={len(tokens)})"
+            )
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            subs = list(self._subs)
+            pubs, self._pubs = list(self._pubs.values()), {}
+        for sub in subs:
+            sub.close()
+        for pub in pubs:
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._session.close()

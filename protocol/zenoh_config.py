@@ -1,0 +1,205 @@
+"""The one place every flysend process builds its ``zenoh.Config``.
+
+Defaults are safe for one machine: peer mode, multicast scouting off, explicit
+``tcp/127.0.0.1:PORT`` endpoints, and a refusal to listen on every interface
+(``0.0.0.0``, ``[::]``) unless that is asked for explicitly. Zenoh's own
+defaults would listen on ``tcp/[::]:0`` and scout by multicast.
+
+Topologies:
+
+* **peer**: one process listens on ``tcp/127.0.0.1:PORT``, the others connect
+  to it. With gossip off, two peers that both connect to a third do not hear
+  each other, so either connect every pair, turn ``gossip`` on, or use a router.
+* **client** + **router**: every process is a client connecting to one router;
+  a Python session in router mode stands in for ``zenohd``. Use this across
+  hosts (the router then listens on a host address, never all interfaces by
+  default).
+
+Every command line gets the same flags from :func:`add_zenoh_args` and turns
+them into a :class:`ZenohEndpoint` with :func:`endpoint_from_args`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import socket
+from dataclasses import dataclass
+
+from protocol.errors import ConfigError
+
+MODES = ("peer", "client", "router")
+DEFAULT_ROUTER_PORT = 7447
+_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_ANY_HOSTS = {"0.0.0.0", "[::]", "::", "*", ""}
+_HOSTPORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]*\]|[^:\[\]/]*):(?P<port>\d+)\Z")
+
+
+def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` (IPv6 hosts get brackets)."""
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"tcp/{host}:{int(port)}"
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _check_endpoint(endpoint: str, *, listen: bool, allow_all_interfaces: bool) -> str:
+    what = "--zenoh-listen" if listen else "--zenoh-connect"
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ConfigError(f"{what} {endpoint!r}: expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    proto, address = endpoint.split("/", 1)
+    address = address.split("?", 1)[0].split("#", 1)[0]
+    if proto not in _PROTOCOLS:
+        raise ConfigError(f"{what} {endpoint!r}: unknown protocol {proto!r} (one of {', '.join(_PROTOCOLS)})")
+    if proto == "unixsock-stream":
+        if not address:
+            raise ConfigError(f"{what} {endpoint!r}: missing socket path")
+        return endpoint
+    m = _HOSTPORT.match(address)
+    if not m:
+        raise ConfigError(f"{what} {endpoint!r}: expected <host>:<port>")
+    host, port = m.group("host"), int(m.group("port"))
+    if port > 65535 or (port == 0 and not listen):
+        raise ConfigError(f"{what} {endpoint!r}: port {port} out of range")
+    if host in _ANY_HOSTS:
+        if not listen:
+            raise ConfigError(f"{what} {endpoint!r}: cannot connect to the wildcard address {host!r}")
+        if not allow_all_interfaces:
+            raise ConfigError(
+                f"{what} {endpoint!r} would listen on every network interface; "
+                "give a specific address (e.g. tcp/127.0.0.1:7447) or allow it explicitly "
+                "(--zenoh-allow-all-interfaces)"
+            )
+    return endpoint
+
+
+@dataclass(frozen=True)
+class ZenohEndpoint:
+    """How one process joins the Zenoh network.
+
+    ``listen`` and ``connect`` are Zenoh endpoints (``tcp/127.0.0.1:7447``).
+    A router with no ``listen`` listens on ``tcp/127.0.0.1:7447``; a client
+    with no ``connect`` connects there. A peer with neither is alone (useful
+    for a single process). ``config_file`` (a Zenoh JSON5 file, e.g. for TLS or
+    authentication) is loaded first and then overridden by the fields here.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    gossip: bool = False
+    allow_all_interfaces: bool = False
+    config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"--zenoh-mode {self.mode!r}: expected one of {', '.join(MODES)}")
+        if isinstance(self.listen, str) or isinstance(self.connect, str):
+            raise ConfigError("zenoh listen/connect must be lists of endpoints, not one string")
+        listen = tuple(self.listen)
+        connect = tuple(self.connect)
+        if self.mode == "client":
+            if listen:
+                raise ConfigError("--zenoh-listen: a client does not listen; use peer or router mode")
+            if not connect:
+                connect = (tcp_endpoint(DEFAULT_ROUTER_PORT),)
+        if self.mode == "router" and not listen:
+            listen = (tcp_endpoint(DEFAULT_ROUTER_PORT),)
+        for e in listen:
+            _check_endpoint(e, listen=True, allow_all_interfaces=self.allow_all_interfaces)
+        for e in connect:
+            _check_endpoint(e, listen=False, allow_all_interfaces=self.allow_all_interfaces)
+        object.__setattr__(self, "listen", listen)
+        object.__setattr__(self, "connect", connect)
+        object.__setattr__(self, "gossip", bool(self.gossip))
+
+    @classmethod
+    def peer_listening(cls, port: int, **kw) -> ZenohEndpoint:
+        """A loopback peer listening on ``port``."""
+        return cls(mode="peer", listen=(tcp_endpoint(port),), **kw)
+
+    @classmethod
+    def peer_connecting(cls, port: int, **kw) -> ZenohEndpoint:
+        """A loopback peer connecting to a peer or router on ``port``."""
+        return cls(mode="peer", connect=(tcp_endpoint(port),), **kw)
+
+    @classmethod
+    def router(cls, port: int = DEFAULT_ROUTER_PORT, **kw) -> ZenohEndpoint:
+        """A router listening on loopback ``port``."""
+        return cls(mode="router", listen=(tcp_endpoint(port),), **kw)
+
+    @classmethod
+    def client(cls, port: int = DEFAULT_ROUTER_PORT, **kw) -> ZenohEndpoint:
+        """A client of the loopback router on ``port``."""
+        return cls(mode="client", connect=(tcp_endpoint(port),), **kw)
+
+    def config_items(self) -> dict[str, object]:
+        """The Zenoh config entries this endpoint sets (path -> JSON value)."""
+        return {
+            "mode": self.mode,
+            "scouting/multicast/enabled": False,
+            "scouting/gossip/enabled": self.gossip,
+            "listen/endpoints": list(self.listen),
+            "connect/endpoints": list(self.connect),
+        }
+
+    def to_config(self):
+        """A fresh ``zenoh.Config`` for this endpoint."""
+        import zenoh
+
+        if self.config_file:
+            try:
+                config = zenoh.Config.from_file(self.config_file)
+            except Exception as exc:  # zenoh raises its own ZError for IO and syntax
+                raise ConfigError(f"--zenoh-config {self.config_file}: {exc}") from exc
+        else:
+            config = zenoh.Config()
+        for path, value in self.config_items().items():
+            config.insert_json5(path, json.dumps(value))
+        return config
+
+    def describe(self) -> str:
+        """One line for logs: mode and endpoints."""
+        parts = [self.mode]
+        if self.listen:
+            parts.append("listen " + ",".join(self.listen))
+        if self.connect:
+            parts.append("connect " + ",".join(self.connect))
+        if self.gossip:
+            parts.append("gossip")
+        return " ".join(parts)
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str = "peer") -> None:
+    """Add the shared ``--zenoh-*`` flags to ``parser``."""
+    g = parser.add_argument_group("zenoh", "how this process joins the Zenoh bus")
+    g.add_argument("--zenoh-mode", choices=MODES, default=default_mode,
+                   help=f"session mode (default {default_mode})")
+    g.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-gossip", action="store_true",
+                   help="let peers discover each other through the peers they connect to")
+    g.add_argument("--zenoh-allow-all-interfaces", action="store_true",
+                   help="allow listening on 0.0.0.0 / [::] (every network interface)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config file loaded first (TLS, auth); the flags above override it")
+
+
+def endpoint_from_args(ns: argparse.Namespace) -> ZenohEndpoint:
+    """The :class:`ZenohEndpoint` described by the flags of :func:`add_zenoh_args`."""
+    return ZenohEndpoint(
+        mode=ns.zenoh_mode,
+        listen=tuple(ns.zenoh_listen or ()),
+        connect=tuple(ns.zenoh_connect or ()),
+        gossip=ns.zenoh_gossip,
+        allow_all_interfaces=ns.zenoh_allow_all_interfaces,
+        config_file=ns.zenoh_config,
+    )
