@@ -11,6 +11,24 @@ uses the paper's 1-indexed cells; the conversion happens only at those edges.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
+
+
+class RunState(IntEnum):
+    """State of the run carried by a :class:`StepTick` (MAVLink FLYSEND_RUN_STATE)."""
+
+    RUNNING = 0
+    FINISHED = 1
+    ABORTED = 2
+
+
+class StepStatus(IntEnum):
+    """An agent's state after a step, carried by :class:`StepDone` (FLYSEND_STEP_STATUS)."""
+
+    OK = 0
+    ARRIVED = 1
+    FAILED = 2
+
 
 Cell = tuple[int, int]
 """A grid cell ``(x, y)``, 0-indexed."""
@@ -77,9 +95,13 @@ class SensorPatch:
 
 @dataclass(frozen=True, slots=True)
 class StepTick:
-    """The lockstep clock: step ``step`` begins (sent by the clock owner)."""
+    """The lockstep clock: step ``step`` begins (sent by the clock owner).
+
+    ``state`` is ``RunState.FINISHED`` / ``ABORTED`` on the tick that ends the run.
+    """
 
     step: int
+    state: RunState = RunState.RUNNING
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,3 +110,17 @@ class StepDone:
 
     agent: int
     step: int
+    status: StepStatus = StepStatus.OK
+
+
+@dataclass(frozen=True, slots=True)
+class CellsAck:
+    """A seeker acknowledges :class:`MapCells` messages by ``seq`` (modulo 2**16).
+
+    Every seq up to and including ``seq`` is acknowledged (cumulative), and
+    ``seq + 1 + i`` for each bit ``i`` set in the 32-bit ``bitmap``.
+    """
+
+    seeker: int
+    seq: int
+    bitmap: int = 0
