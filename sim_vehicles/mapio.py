@@ -352,6 +352,15 @@ def occupancy_to_pixels(
     raise ValueError(f"unknown map mode {mode!r}")
 
 
+def _yaml_float(v: float) -> str:
+    """repr() of a finite float, with the dot YAML 1.1 (PyYAML, yaml-cpp) needs: 1e-05 -> 1.0e-05."""
+    text = repr(float(v))
+    mantissa, e, exponent = text.partition("e")
+    if e and "." not in mantissa:
+        text = f"{mantissa}.0e{exponent}"
+    return text
+
+
 def _pgm_bytes(grey: np.ndarray) -> bytes:
     h, w = grey.shape
     return b"P5\n%d %d\n255\n" % (w, h) + np.ascontiguousarray(grey, dtype=np.uint8).tobytes()
@@ -388,15 +397,18 @@ def save_map(
     else:
         image_path = yaml_path.with_suffix(".pgm")
         image_path.write_bytes(_pgm_bytes(grey))
-    ox, oy, oyaw = (float(v) for v in grid.origin)
+    values = [float(grid.resolution), *(float(v) for v in grid.origin)]
+    if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[0] <= 0:
+        raise ValueError(f"need a finite resolution > 0 and origin (x, y, yaw), got {grid.resolution}, {grid.origin}")
+    res, ox, oy, oyaw = (_yaml_float(v) for v in values)
     text = (
         f"image: {json.dumps(image_path.name)}\n"
         f"mode: {mode}\n"
-        f"resolution: {float(grid.resolution)!r}\n"
-        f"origin: [{ox!r}, {oy!r}, {oyaw!r}]\n"
+        f"resolution: {res}\n"
+        f"origin: [{ox}, {oy}, {oyaw}]\n"
         f"negate: 0\n"
-        f"occupied_thresh: {float(occupied_thresh)!r}\n"
-        f"free_thresh: {float(free_thresh)!r}\n"
+        f"occupied_thresh: {_yaml_float(occupied_thresh)}\n"
+        f"free_thresh: {_yaml_float(free_thresh)}\n"
     )
     yaml_path.write_text(text, encoding="utf-8")
     return image_path
