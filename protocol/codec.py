@@ -43,12 +43,12 @@ CRC_LEN = 2
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
 
-MSG_ID_PATH_REQUEST = 52000
-MSG_ID_MAP_CELLS = 52001
-MSG_ID_SENSOR_PATCH = 52002
-MSG_ID_STEP = 52003
-MSG_ID_STEP_DONE = 52004
-MSG_ID_CELLS_ACK = 52005
+MSG_ID_PATH_REQUEST = 54000
+MSG_ID_MAP_CELLS = 54001
+MSG_ID_SENSOR_PATCH = 54002
+MSG_ID_STEP = 54003
+MSG_ID_STEP_DONE = 54004
+MSG_ID_CELLS_ACK = 54005
 
 WAYPOINTS_PER_FRAME = 59
 """Length of FLYSEND_PATH_REQUEST's wp_x / wp_y arrays."""
@@ -394,6 +394,8 @@ class Decoder:
         self.rejections: Counter[str] = Counter()
         self.accepted = 0
         """Frames accepted (a multi-part message counts each of its frames)."""
+        self.accepted_bytes = 0
+        """Bytes of accepted frames: with the rejected frames' bytes, all bytes fed."""
         self._mav = dialect.MAVLink(None)  # no secret key: signatures are checked here
         self._map = dialect.mavlink_map
         self._stream_ts: dict[tuple[int, int, int], int] = {}
@@ -496,6 +498,7 @@ class Decoder:
         if commit_ts is not None:
             self._stream_ts[commit_ts[0]] = commit_ts[1]
         self.accepted += 1
+        self.accepted_bytes += len(frame)
         return value
 
     def _value(self, m: Any, msgid: int, sysid: int, compid: int) -> Decoded | None:

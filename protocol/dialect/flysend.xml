@@ -2,7 +2,7 @@
 <mavlink>
   <!-- flysend: one UAV supporter maps an unknown grid and sends map cells to
        ground seekers ("Where to Fly, What to Send").
-       Message id range 52000 - 52099: outside every id in the include graphs of
+       Message id range 54000 - 54099: outside every id in the include graphs of
        common.xml and ardupilotmega.xml (tests/test_dialect.py checks this).
        Grid cells are 0-indexed (x, y), (0, 0) the lower-left cell. -->
   <include>common.xml</include>
@@ -35,7 +35,7 @@
     </enum>
   </enums>
   <messages>
-    <message id="52000" name="FLYSEND_PATH_REQUEST">
+    <message id="54000" name="FLYSEND_PATH_REQUEST">
       <description>A seeker's path data rho(pi_hat, m) (paper eq. 5) and path-uncertainty fraction epsilon (eq. 6), sent to the supporter. A request whose way-points do not fit one payload is split over PART_COUNT frames that share SEEKER and STEP.</description>
       <field type="uint8_t" name="seeker">Seeker id.</field>
       <field type="uint32_t" name="step">Lockstep step the request belongs to.</field>
@@ -49,7 +49,7 @@
       <field type="uint16_t[59]" name="wp_x">Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used.</field>
       <field type="uint16_t[59]" name="wp_y">Way-point y (0-indexed); the first COUNT entries are used.</field>
     </message>
-    <message id="52001" name="FLYSEND_MAP_CELLS">
+    <message id="54001" name="FLYSEND_MAP_CELLS">
       <description>Map cells (o, x, y) from the supporter to one seeker, each packed into exactly b0 bits, MSB first. A message that does not fit one payload is split over PART_COUNT frames that share SEEKER, STEP and SEQ; its cells are the parts' cells in part order.</description>
       <field type="uint8_t" name="seeker">Target seeker id.</field>
       <field type="uint32_t" name="step">Lockstep step the cells were sent in.</field>
@@ -60,7 +60,7 @@
       <field type="uint8_t" name="part_count">Number of parts of the message (at least 1).</field>
       <field type="uint8_t[244]" name="data">COUNT cells at B0 bits each, MSB-first bit stream, last byte zero-padded.</field>
     </message>
-    <message id="52002" name="FLYSEND_SENSOR_PATCH">
+    <message id="54002" name="FLYSEND_SENSOR_PATCH">
       <description>A vehicle's sensor window, clipped to the map: WIDTH x HEIGHT occupancy values, row-major from the bottom row. Split over PART_COUNT frames of 242 values each (the last one shorter) when it does not fit one.</description>
       <field type="uint8_t" name="agent">Vehicle id.</field>
       <field type="uint32_t" name="step">Lockstep step of the observation.</field>
@@ -72,18 +72,18 @@
       <field type="uint8_t" name="part_count">Number of parts: ceil(width * height / 242).</field>
       <field type="uint8_t[242]" name="values">Occupancy 0..100 of the window cells part * 242 onwards, row-major from the bottom row.</field>
     </message>
-    <message id="52003" name="FLYSEND_STEP">
+    <message id="54003" name="FLYSEND_STEP">
       <description>Lockstep clock tick from the clock owner: step STEP begins (or the run has ended).</description>
       <field type="uint32_t" name="step">The step that begins.</field>
       <field type="uint8_t" name="state" enum="FLYSEND_RUN_STATE">Run state.</field>
     </message>
-    <message id="52004" name="FLYSEND_STEP_DONE">
+    <message id="54004" name="FLYSEND_STEP_DONE">
       <description>An agent has finished its part of step STEP.</description>
       <field type="uint8_t" name="agent">Agent id.</field>
       <field type="uint32_t" name="step">The step finished.</field>
       <field type="uint8_t" name="status" enum="FLYSEND_STEP_STATUS">The agent's state.</field>
     </message>
-    <message id="52005" name="FLYSEND_CELLS_ACK">
+    <message id="54005" name="FLYSEND_CELLS_ACK">
       <description>A seeker acknowledges FLYSEND_MAP_CELLS messages: every seq up to and including SEQ (cumulative, modulo 2^16), and seq + 1 + i for each bit i set in BITMAP.</description>
       <field type="uint8_t" name="seeker">Acknowledging seeker id.</field>
       <field type="uint16_t" name="seq">Cumulative acknowledged seq.</field>
