@@ -279,9 +279,9 @@ def scene_update(entities: Sequence[dict], *, deletions: Sequence[dict] = ()) ->
 def scene_of(
     *,
     timestamp_ns: int,
-    positions: Mapping[str, tuple[int, int]] = {},
-    paths: Mapping[str, Sequence[tuple[int, int]]] = {},
-    colors: Mapping[str, RGBA] = {},
+    positions: Mapping[str, tuple[int, int]] | None = None,
+    paths: Mapping[str, Sequence[tuple[int, int]]] | None = None,
+    colors: Mapping[str, RGBA] | None = None,
     shape: str = "cube",
     resolution: float = 1.0,
     origin: tuple[float, float] = (0.0, 0.0),
@@ -292,6 +292,7 @@ def scene_of(
     Entity ids are ``pos/<name>`` and ``path/<name>`` so a later update replaces
     them; ``colors[name]`` colours both.
     """
+    positions, paths, colors = positions or {}, paths or {}, colors or {}
     entities = []
     for name, cell in positions.items():
         kw = {"color": colors[name]} if name in colors else {}

@@ -34,6 +34,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from protocol import foxglove
+from protocol.errors import UserError
 
 MAVLINK2_ENCODING = "mavlink2"
 JSON_ENCODING = "json"
@@ -92,7 +93,10 @@ class WireLogWriter:
         if missing:
             raise ValueError(f"wire log metadata is missing {', '.join(missing)}")
         self.path = os.fspath(path)
-        self._file = open(self.path, "wb")
+        try:
+            self._file = open(self.path, "wb")
+        except OSError as exc:
+            raise UserError(f"wire log {self.path}: cannot write: {exc.strerror}") from None
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="flysend-wirelog")
         self.metadata = stringify_metadata(metadata)
@@ -184,8 +188,8 @@ class WireLogWriter:
         Cells are 0-indexed ``(x, y)``; see :func:`protocol.foxglove.scene_of`.
         """
         msg = foxglove.scene_of(
-            timestamp_ns=log_time_ns, positions=positions or {}, paths=paths or {},
-            colors=colors or {}, shape=shape, resolution=resolution, origin=origin, frame_id=frame_id,
+            timestamp_ns=log_time_ns, positions=positions, paths=paths,
+            colors=colors, shape=shape, resolution=resolution, origin=origin, frame_id=frame_id,
         )
         self.log_scene_update(topic, msg, log_time_ns=log_time_ns, step=step)
 

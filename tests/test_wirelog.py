@@ -253,6 +253,12 @@ def test_read_errors_name_the_file(tmp_path: Path) -> None:
         assert str(p) in msg and "\n" not in msg
 
 
+def test_writer_unwritable_path_is_a_user_error(tmp_path: Path) -> None:
+    target = tmp_path / "no-such-dir" / "run.mcap"
+    with pytest.raises(UserError, match="no-such-dir"):
+        WireLogWriter(target, metadata=META)
+
+
 def test_recover_refuses_to_overwrite_its_input(tmp_path: Path) -> None:
     path = tmp_path / "a.mcap"
     _write_run(path, [[("k", b"\xfd")]])
