@@ -202,3 +202,9 @@ def test_silent_and_thread_safe(capfd):
     assert all(results[k] == expected for k in range(4))
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+def test_refuses_instances_beyond_exact_float_range():
+    # Composite costs ~ r * C per rank step; objective values must stay below 2**53.
+    with pytest.raises(ValueError, match="too large to solve exactly"):
+        allocate_bandwidth([0.5, 0.9] * 10, [10**9] * 20, 10**8, 0)
