@@ -69,6 +69,7 @@ def summarize(contents: LogContents, header_fn: HeaderFn | None = None) -> dict:
     periods: dict[int, dict[int, list[int]]] = defaultdict(lambda: defaultdict(lambda: [0, 0, 0]))
     seen: dict[int, set[bytes]] = defaultdict(set)
     duplicates = 0
+    b0_mismatches = 0
     rejections: Counter[str] = Counter()
     rejections_by_key: Counter[str] = Counter()
     bad_rejection_records = 0
@@ -90,6 +91,8 @@ def summarize(contents: LogContents, header_fn: HeaderFn | None = None) -> dict:
         if header is None:
             continue
         seeker, step, _seq, b0, count = header
+        if b0_bits is not None and b0 != b0_bits:
+            b0_mismatches += 1
         period = step // period_steps
         if data in seen[period]:
             duplicates += 1
@@ -142,6 +145,7 @@ def summarize(contents: LogContents, header_fn: HeaderFn | None = None) -> dict:
         "budget_violations": len(violations),
         "violating_periods": violations,
         "duplicate_frames": duplicates,
+        "b0_mismatches": b0_mismatches,
         "rejections": {
             "total": sum(rejections.values()),
             "by_reason": dict(sorted(rejections.items())),
@@ -187,6 +191,8 @@ def format_summary(s: dict) -> str:
             lines.append(f"    period {p['period']} (step {p['first_step']}): {p['bits']} bits ({per}){flag}")
         if s["duplicate_frames"]:
             lines.append(f"  {s['duplicate_frames']} map-cells frames logged on more than one key (counted once)")
+    if s["b0_mismatches"]:
+        lines.append(f"  WARNING: {s['b0_mismatches']} map-cells frames carry a b0 other than the run's b0_bits")
     if s["budget_bits"] is not None:
         lines.append(f"  budget violations: {s['budget_violations']}"
                      + (f" (periods {', '.join(map(str, s['violating_periods']))})" if s["violating_periods"] else ""))

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from protocol.cells import CellCodec
 from protocol.codec import Codec
 from protocol.dialect import flysend
-from protocol.logcli import default_recovered_path, summarize
+from protocol.logcli import default_recovered_path, format_summary, summarize
 from protocol.messages import MapCells, StepTick
 from protocol.wirelog import WireLogWriter
 from protocol.wirelog_read import read_log
@@ -93,6 +93,7 @@ def test_inspect_json_known_bits(tmp_path: Path, capsys) -> None:
     assert s["max_bits_per_period"] == 357
     assert s["budget_violations"] == 1 and s["violating_periods"] == [1]
     assert s["duplicate_frames"] == 1
+    assert s["b0_mismatches"] == 0
     assert s["rejections"]["total"] == 3
     assert s["rejections"]["by_reason"] == {"bad_crc": 2, "unknown_msgid": 1}
     channels = {c["topic"]: c for c in s["channels"]}
@@ -179,6 +180,8 @@ def test_summary_with_a_stub_header_function(tmp_path: Path) -> None:
     s = summarize(read_log(path), header_fn=stub)
     assert [p["bits"] for p in s["periods"]] == [30, 70, 60]
     assert s["budget_violations"] == 0
+    assert s["b0_mismatches"] == 3  # the stub says b0 = 10, the run says 17
+    assert "b0 other than" in format_summary(s)
 
 
 def test_export_tlog_command(tmp_path: Path, capsys) -> None:
