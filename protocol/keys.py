@@ -193,8 +193,8 @@ def _chunks(keyexpr: str) -> list[str]:
         if "*" in c and c not in ("*", "**"):
             raise ValueError(f"key expression {keyexpr!r}: '*' must be a whole chunk")
     for a, b in zip(chunks, chunks[1:]):
-        if a == b == "**":
-            raise ValueError(f"key expression {keyexpr!r} repeats '**' (not canonical)")
+        if a == "**" and b in ("*", "**"):
+            raise ValueError(f"key expression {keyexpr!r} is not canonical ('**/*' is '*/**', '**/**' is '**')")
     return chunks
 
 

@@ -144,6 +144,9 @@ class ZenohEndpoint:
         return {
             "mode": self.mode,
             "scouting/multicast/enabled": False,
+            # Without multicast there is nothing to wait for; Zenoh's default
+            # delay makes opening a router take 0.5 s.
+            "scouting/delay": 0,
             "scouting/gossip/enabled": self.gossip,
             "listen/endpoints": list(self.listen),
             "connect/endpoints": list(self.connect),
