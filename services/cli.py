@@ -53,6 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"flysend: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader went away (``flysend log inspect ... | head``): not an error.
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("flysend: interrupted", file=sys.stderr)
         return 130

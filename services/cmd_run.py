@@ -60,9 +60,68 @@ def write_result(res: RunResult, out: Path) -> Path:
     return path
 
 
-def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | None) -> RunResult:
+def make_transport(sc: Scenario, framework: str, budget: int | None, team, run_id: str = "run", *, on_reject=None):
+    """The in-process bus transport: real MAVLink 2 frames through a budget gate."""
+    from protocol.cells import CellCodec, cell_bits
+    from protocol.transport import BusTransport
+
+    occ_bits, coord_bits, _ = cell_bits(sc.width, sc.height, sc.params.phi_max)
+    codec = CellCodec(occ_bits, coord_bits, scenario_b0(sc))
+    policy = FRAMEWORKS[framework][0]
+    budget_bits = budget * codec.b0 if policy == "milp" else None
+    return BusTransport(run_id, list(range(1, len(team.seekers) + 1)), codec, (sc.width, sc.height),
+                        budget_bits=budget_bits, period_steps=sc.params.T, on_reject=on_reject)
+
+
+def run_metadata(sc: Scenario, framework: str, budget: int | None, trial, run_id: str) -> dict:
+    policy = FRAMEWORKS[framework][0]
+    b0 = scenario_b0(sc)
+    return {"b0_bits": b0, "budget_bits": budget * b0 if policy == "milp" else None,
+            "budget_cells": budget if policy == "milp" else None, "period_steps": sc.params.T,
+            "map": sc.name, "framework": framework, "run_id": run_id, "trial": trial,
+            "width": sc.width, "height": sc.height, "version": flysend_version()}
+
+
+def flysend_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("flysend")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | None, *,
+            wire_log: bool = True) -> RunResult:
+    """One in-process run through the real frames; writes result.json (and wire.mcap) to ``out``."""
+    from services.recording import WireRecorder
+
     t0 = time.perf_counter()  # wall time is measured here, at the adapter, never in the algorithms
-    res = run_simulation(sc, framework, budget, team=team, trial=trial)
+    run_id = "run"
+    recorder = None
+    if out is not None and wire_log:
+        out.mkdir(parents=True, exist_ok=True)
+        holder: list = []
+        transport = make_transport(sc, framework, budget, team, run_id,
+                                   on_reject=lambda *a: holder[0].on_reject(*a) if holder else None)
+        recorder = WireRecorder(out / "wire.mcap", run_metadata(sc, framework, budget, trial, run_id), transport)
+        holder.append(recorder)
+    else:
+        transport = make_transport(sc, framework, budget, team, run_id)
+    try:
+        res = run_simulation(sc, framework, budget, team=team, trial=trial, transport=transport, recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    st = transport.stats()
+    res.wire_bytes = sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells"))
+    res.extra["wire_bytes_total"] = st["wire_bytes"]
+    res.extra["frames"] = st["frames"]
+    res.extra["max_bits_per_period"] = st["max_bits_per_period"]
+    res.extra["budget_refused"] = st["refused"]
+    res.extra["rejections"] = st["rejections"]
+    if st["cells_sent"] != res.cells_sent:
+        raise RuntimeError(f"bus counted {st['cells_sent']} cells, supporter {res.cells_sent}")
     res.wall_s = round(time.perf_counter() - t0, 4)
     if out is not None:
         write_result(res, out)

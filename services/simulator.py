@@ -139,6 +139,7 @@ class RunResult:
 def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None, *,
                    team: Team | None = None, trial: int | None = None,
                    transport: Transport | None = None,
+                   recorder=None,
                    on_step: Callable[[int, dict], None] | None = None) -> RunResult:
     """Run one scenario under one framework to the end (all arrived or the step limit)."""
     if framework not in FRAMEWORKS:
@@ -199,8 +200,12 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
         if supporter is not None:
             new, ok = world.air_move(supporter.pos, supporter.next_cell())
             supporter.moved(new)
+        if recorder is not None:
+            recorder.end_step(step, supporter, seekers)
         if on_step is not None:
             on_step(step, {"active": len(active)})
+    if recorder is not None:
+        recorder.end_step(step, supporter, seekers)  # the final sensing and arrivals
     results = [
         SeekerResult(s.sid, s.start, s.goal, s.arrived, s.travelled_cost(), steps_taken[s.sid],
                      s.cells_received, list(s.trajectory), s.sensed.copy(), s.received.copy(),

@@ -1,0 +1,92 @@
+"""Agent endpoints on the bus: values in, MAVLink 2 frames on the wire, values out.
+
+An endpoint pairs one agent's :class:`~protocol.codec.Codec` (its sysid, its
+sequence numbers) with the :class:`~protocol.codec.Decoder` for what it
+receives and the bus subscriptions it needs. The in-process simulator puts all
+endpoints on one :class:`~protocol.bus.MemoryBus`; each agent process holds its
+own endpoint on a Zenoh bus. Either way the same bytes are published on the
+same keys.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from protocol import keys
+from protocol.budget import BudgetGate
+from protocol.bus import Bus
+from protocol.cells import CellCodec
+from protocol.codec import Codec, Decoder
+from protocol.dialect import flysend
+from protocol.ids import COMPANION_COMPID, SUPPORTER_AGENT, agent_sysid
+from protocol.messages import MapCells, PathRequest
+from protocol.signing import SigningConfig
+
+RejectHook = Callable[[str, str, bytes], None]
+"""on_reject(key, reason, frame)"""
+
+
+class _Endpoint:
+    def __init__(self, agent: int, cell_codec: CellCodec, map_size: tuple[int, int], *,
+                 signing: SigningConfig | None = None, on_reject: RejectHook | None = None) -> None:
+        self.agent = agent
+        self.codec = Codec(flysend, agent_sysid(agent), COMPANION_COMPID, cell_codec=cell_codec, signing=signing)
+        self._on_reject = on_reject
+        self._key = ""
+        self.decoder = Decoder(flysend, cell_codec=cell_codec, map_size=map_size, signing=signing,
+                               on_reject=self._rejected)
+
+    def _rejected(self, reason: str, frame: bytes) -> None:
+        if self._on_reject is not None:
+            self._on_reject(self._key, reason, frame)
+
+    def _feed(self, key: str, frame: bytes) -> list:
+        self._key = key
+        return self.decoder.feed(frame)
+
+
+class SeekerEndpoint(_Endpoint):
+    """Seeker k: publishes its path requests, receives the map cells addressed to it."""
+
+    def __init__(self, bus: Bus, run: str, seeker: int, cell_codec: CellCodec, map_size: tuple[int, int],
+                 **kw) -> None:
+        super().__init__(seeker, cell_codec, map_size, **kw)
+        self.bus = bus
+        self.run = run
+        self.request_key = keys.request_key(run, seeker)
+        self.cells_sub = bus.subscribe(keys.cells_key(run, seeker))
+
+    def send_request(self, req: PathRequest) -> None:
+        for frame in self.codec.encode(req):
+            self.bus.publish(self.request_key, frame)
+
+    def poll_cells(self) -> list[MapCells]:
+        out = []
+        for key, frame in self.cells_sub.drain():
+            out.extend(v for v in self._feed(key, frame) if isinstance(v, MapCells) and v.seeker == self.agent)
+        return out
+
+
+class SupporterEndpoint(_Endpoint):
+    """The supporter: receives every seeker's requests, sends map cells through the budget gate."""
+
+    def __init__(self, bus: Bus, run: str, cell_codec: CellCodec, map_size: tuple[int, int], *,
+                 budget_bits: int | None, period_steps: int = 1, **kw) -> None:
+        super().__init__(SUPPORTER_AGENT, cell_codec, map_size, **kw)
+        self.run = run
+        self.gate = BudgetGate(bus, budget_bits, cell_codec.b0, period_steps)
+        self.requests_sub = bus.subscribe(keys.all_requests(run))
+
+    def poll_requests(self, step: int) -> dict[int, PathRequest]:
+        """This step's requests, one per seeker (a later one replaces an earlier one)."""
+        out: dict[int, PathRequest] = {}
+        for key, frame in self.requests_sub.drain():
+            _, sid = keys.parse_key(key)
+            for v in self._feed(key, frame):
+                # A request counts only on its own seeker's key and for this step.
+                if isinstance(v, PathRequest) and v.seeker == sid and v.step == step:
+                    out[v.seeker] = v
+        return out
+
+    def send_cells(self, msg: MapCells) -> None:
+        for frame in self.codec.encode(msg):
+            self.gate.publish(keys.cells_key(self.run, msg.seeker), frame)

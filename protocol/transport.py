@@ -1,0 +1,56 @@
+"""The in-process transport: every agent's endpoint on one deterministic MemoryBus.
+
+It gives the simulator (``services.simulator``) the same frames on the same
+keys as the multi-process run, and records them: a subscription to
+``flysend/<run>/**`` sees every frame, which :meth:`BusTransport.recorded`
+hands out step by step for the wire log.
+"""
+from __future__ import annotations
+
+from protocol import keys
+from protocol.bus import MemoryBus
+from protocol.cells import CellCodec
+from protocol.endpoints import SeekerEndpoint, SupporterEndpoint
+from protocol.messages import MapCells, PathRequest
+
+
+class BusTransport:
+    def __init__(self, run: str, seekers: list[int], cell_codec: CellCodec, map_size: tuple[int, int], *,
+                 budget_bits: int | None, period_steps: int = 1, signing=None, on_reject=None) -> None:
+        self.run = run
+        self.bus = MemoryBus()
+        self.recorder = self.bus.subscribe(keys.all_keys(run))
+        kw = {"signing": signing, "on_reject": on_reject}
+        self.supporter = SupporterEndpoint(self.bus, run, cell_codec, map_size, budget_bits=budget_bits,
+                                           period_steps=period_steps, **kw)
+        self.seekers = {sid: SeekerEndpoint(self.bus, run, sid, cell_codec, map_size, **kw) for sid in seekers}
+
+    # -- services.simulator.Transport ------------------------------------
+    def send_request(self, req: PathRequest) -> None:
+        self.seekers[req.seeker].send_request(req)
+
+    def collect_requests(self, step: int) -> dict[int, PathRequest]:
+        return self.supporter.poll_requests(step)
+
+    def send_cells(self, msg: MapCells) -> None:
+        self.supporter.send_cells(msg)
+
+    def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
+        return self.seekers[seeker].poll_cells()
+
+    # -- accounting ------------------------------------------------------
+    def recorded(self) -> list[tuple[str, bytes]]:
+        """Every frame published since the last call, in publish order."""
+        return self.recorder.drain()
+
+    def stats(self) -> dict:
+        st = self.supporter.gate.stats()
+        rej = {}
+        for ep in [self.supporter, *self.seekers.values()]:
+            for k, v in ep.decoder.rejections.items():
+                rej[k] = rej.get(k, 0) + v
+        st["rejections"] = rej
+        return st
+
+    def close(self) -> None:
+        self.bus.close()
