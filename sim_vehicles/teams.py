@@ -218,8 +218,8 @@ def random_team(
             )
         if len(seekers) < i:
             raise UserError(
-                f"random team: the {w}x{h} map has too few traversable cells for "
-                f"{n_seekers} seekers with distinct starts"
+                f"random team: the {w}x{h} map has only {int(eligible.sum())} possible start "
+                f"cells (a connected goal >= {min_distance} away) for {n_seekers} seekers"
             )
     supporter = (int(rng.integers(w)), int(rng.integers(h)))
     return {"supporter": supporter, "seekers": seekers}
