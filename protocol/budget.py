@@ -106,37 +106,48 @@ class BudgetGate(Bus):
 
     def publish(self, key: str, frame: bytes) -> None:
         """Send ``frame``; on a cells key, refuse it with :class:`BudgetExceeded` if over budget."""
-        frame = bytes(frame)
-        header = None
+        self.publish_many(key, [frame])
+
+    def publish_many(self, key: str, frames) -> None:
+        """Send the frames of one message (e.g. a multi-part MapCells) all or none.
+
+        The budget is checked for all of them together before any is sent, so
+        a message is never cut short by the budget.
+        """
+        frames = [bytes(f) for f in frames]
         try:
             kind, ident = keys.parse_key(key)
         except ValueError:
             kind, ident = None, None
-        if kind == "cells":
-            header = self.header_fn(frame)
+        headers = [self.header_fn(f) if kind == "cells" else None for f in frames]
         with self._lock:
-            if header is not None:
-                seeker, step, _seq, frame_b0, count = header
-                if seeker != ident:
-                    raise ValueError(f"map-cell frame for seeker {seeker} published on {key!r}")
-                if frame_b0 != self.b0:
-                    raise ValueError(f"map-cell frame declares b0={frame_b0} but the budget counts b0={self.b0}")
-                if step < 0 or count < 0:
-                    raise ValueError(f"map-cell frame with step={step}, count={count}")
-                period = self.period_of(step)
-                bits = count * self.b0
-                used = sum(self._per_period.get(period, {}).values())
-                if self.budget_bits is not None and used + bits > self.budget_bits:
-                    self.refused += 1
-                    raise BudgetExceeded(period, used, bits, self.budget_bits, seeker)
+            asked: dict[int, int] = defaultdict(int)  # period -> bits
+            for header in headers:
+                if header is not None:
+                    seeker, step, _seq, frame_b0, count = header
+                    if seeker != ident:
+                        raise ValueError(f"map-cell frame for seeker {seeker} published on {key!r}")
+                    if frame_b0 != self.b0:
+                        raise ValueError(f"map-cell frame declares b0={frame_b0} but the budget counts b0={self.b0}")
+                    if step < 0 or count < 0:
+                        raise ValueError(f"map-cell frame with step={step}, count={count}")
+                    asked[self.period_of(step)] += count * self.b0
+            if self.budget_bits is not None:
+                for period, bits in asked.items():
+                    used = sum(self._per_period.get(period, {}).values())
+                    if used + bits > self.budget_bits:
+                        self.refused += 1
+                        raise BudgetExceeded(period, used, bits, self.budget_bits, ident)
             # Publishing under the lock keeps check-and-account atomic across threads.
-            self.bus.publish(key, frame)
-            self._frames += 1
-            self._wire_by_key[key] += len(frame)
-            if header is not None:
-                self._map_frames += 1
-                self._cells += count
-                self._per_period[period][seeker] += bits
+            for frame, header in zip(frames, headers):
+                self.bus.publish(key, frame)
+                self._frames += 1
+                self._wire_by_key[key] += len(frame)
+                if header is not None:
+                    seeker, step, _seq, _b0, count = header
+                    self._map_frames += 1
+                    self._cells += count
+                    self._per_period[self.period_of(step)][seeker] += count * self.b0
 
     def stats(self) -> dict:
         """What went through the gate.
