@@ -155,4 +155,7 @@ class CellCodec:
                         raise ValueError(f"cell {i}: {field}={v} does not fit")
         if arr.dtype.kind not in "iu":
             raise ValueError(f"cells must be (o, x, y) integer triples, got dtype {arr.dtype}")
+        if arr.dtype.kind == "u" and arr.size and int(arr.max()) > np.iinfo(np.int64).max:
+            i = int(np.argmax(arr.max(axis=1)))
+            raise ValueError(f"cell {i}: value {int(arr[i].max())} does not fit")
         return arr.astype(np.int64)
