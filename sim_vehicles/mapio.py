@@ -170,9 +170,11 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, np.ndarray | None, int]:
             img.load()
             mode = img.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
+                # Pillow opens 16-bit grey PNGs as I;16 or I; PNG holds at most 16 bits.
                 arr = np.asarray(img, dtype=np.int64)
-                maxval = 65535 if mode.startswith("I;16") else max(int(arr.max(initial=0)), 1)
-                return arr[:, :, None], None, maxval
+                if arr.size and (arr.min() < 0 or arr.max() > 65535):
+                    raise _ImageError("pixel values outside 0..65535")
+                return arr[:, :, None], None, 65535
             if mode == "P":
                 img = img.convert("RGBA" if "transparency" in img.info else "RGB")
             elif mode not in ("L", "LA", "RGB", "RGBA"):
