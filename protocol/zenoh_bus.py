@@ -25,6 +25,11 @@ from protocol.errors import UserError
 from protocol.zenoh_config import ZenohEndpoint
 
 
+def _one_line(exc: Exception) -> str:
+    # Zenoh appends " at <rust source path>" to its messages; users need only the reason.
+    return str(exc).split(" at /", 1)[0].strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
 class ZenohOpenError(UserError):
     """The Zenoh session could not be opened (e.g. no router at the connect endpoint)."""
 
@@ -42,7 +47,9 @@ class ZenohBus(Bus):
         try:
             self._session = zenoh.open(config if config is not None else self.endpoint.to_config())
         except zenoh.ZError as exc:
-            raise ZenohOpenError(f"cannot open Zenoh session ({self.endpoint.describe()}): {exc}") from exc
+            raise ZenohOpenError(
+                f"cannot open Zenoh session ({self.endpoint.describe()}): {_one_line(exc)}"
+            ) from exc
         self._lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: dict[Subscription, tuple[object, object]] = {}

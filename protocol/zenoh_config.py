@@ -160,7 +160,8 @@ class ZenohEndpoint:
             try:
                 config = zenoh.Config.from_file(self.config_file)
             except Exception as exc:  # zenoh raises its own ZError for IO and syntax
-                raise ConfigError(f"--zenoh-config {self.config_file}: {exc}") from exc
+                reason = (str(exc).split(" at /", 1)[0].strip().splitlines() or [type(exc).__name__])[0]
+                raise ConfigError(f"--zenoh-config {self.config_file}: {reason}") from exc
         else:
             config = zenoh.Config()
         for path, value in self.config_items().items():

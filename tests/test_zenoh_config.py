@@ -1,0 +1,135 @@
+"""The shared Zenoh configuration: safe loopback defaults, the same flags everywhere."""
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+
+import pytest
+
+from protocol import keys
+from protocol.errors import ConfigError, UserError
+from protocol.zenoh_bus import ZenohBus, ZenohOpenError
+from protocol.zenoh_config import (
+    ZenohEndpoint,
+    add_zenoh_args,
+    endpoint_from_args,
+    free_tcp_port,
+    tcp_endpoint,
+)
+
+
+def cfg(endpoint: ZenohEndpoint, path: str):
+    return json.loads(endpoint.to_config().get_json(path))
+
+
+def test_default_is_a_lonely_peer_that_listens_nowhere_and_never_scouts():
+    e = ZenohEndpoint()
+    assert (e.mode, e.listen, e.connect, e.gossip) == ("peer", (), (), False)
+    assert cfg(e, "mode") == "peer"
+    assert cfg(e, "listen/endpoints") == []  # not Zenoh's default tcp/[::]:0
+    assert cfg(e, "scouting/multicast/enabled") is False
+    assert cfg(e, "scouting/gossip/enabled") is False
+
+
+def test_router_and_client_default_to_loopback_7447():
+    assert ZenohEndpoint(mode="router").listen == ("tcp/127.0.0.1:7447",)
+    assert ZenohEndpoint(mode="client").connect == ("tcp/127.0.0.1:7447",)
+    c = ZenohEndpoint.client(9000)
+    assert cfg(c, "mode") == "client" and cfg(c, "connect/endpoints") == ["tcp/127.0.0.1:9000"]
+    assert cfg(c, "scouting/multicast/enabled") is False
+
+
+def test_endpoints_reach_the_config():
+    e = ZenohEndpoint(mode="peer", listen=("tcp/127.0.0.1:7001",), connect=("tcp/127.0.0.1:7002", "tcp/[::1]:7003"),
+                      gossip=True)
+    assert cfg(e, "listen/endpoints") == ["tcp/127.0.0.1:7001"]
+    assert cfg(e, "connect/endpoints") == ["tcp/127.0.0.1:7002", "tcp/[::1]:7003"]
+    assert cfg(e, "scouting/gossip/enabled") is True
+    assert e.describe() == "peer listen tcp/127.0.0.1:7001 connect tcp/127.0.0.1:7002,tcp/[::1]:7003 gossip"
+    assert tcp_endpoint(5, "::1") == "tcp/[::1]:5"
+
+
+@pytest.mark.parametrize("listen", ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "udp/0.0.0.0:1", "tcp/:7447"])
+def test_listening_on_every_interface_needs_explicit_consent(listen):
+    with pytest.raises(ConfigError, match="every network interface"):
+        ZenohEndpoint(mode="router", listen=(listen,))
+    e = ZenohEndpoint(mode="router", listen=(listen,), allow_all_interfaces=True)
+    assert e.listen == (listen,)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(mode="server"), "--zenoh-mode"),
+        (dict(mode="client", listen=("tcp/127.0.0.1:1",)), "does not listen"),
+        (dict(listen=("127.0.0.1:7447",)), "<protocol>/<address>"),
+        (dict(listen=("http/127.0.0.1:80",)), "unknown protocol"),
+        (dict(listen=("tcp/127.0.0.1",)), "<host>:<port>"),
+        (dict(listen=("tcp/127.0.0.1:70000",)), "out of range"),
+        (dict(connect=("tcp/127.0.0.1:0",)), "out of range"),
+        (dict(connect=("tcp/0.0.0.0:7447",)), "wildcard"),
+        (dict(listen="tcp/127.0.0.1:7447"), "lists of endpoints"),
+    ],
+)
+def test_bad_endpoints_are_config_errors_naming_the_flag(kw, match):
+    with pytest.raises(ConfigError, match=match) as info:
+        ZenohEndpoint(**kw)
+    assert isinstance(info.value, UserError) and "\n" not in str(info.value)
+
+
+def test_flags_round_trip():
+    p = argparse.ArgumentParser()
+    add_zenoh_args(p)
+    assert endpoint_from_args(p.parse_args([])) == ZenohEndpoint()
+    ns = p.parse_args(["--zenoh-mode", "peer", "--zenoh-listen", "tcp/127.0.0.1:7001",
+                       "--zenoh-connect", "tcp/127.0.0.1:7002", "--zenoh-connect", "tcp/127.0.0.1:7003",
+                       "--zenoh-gossip"])
+    assert endpoint_from_args(ns) == ZenohEndpoint(
+        listen=("tcp/127.0.0.1:7001",), connect=("tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"), gossip=True)
+    ns = p.parse_args(["--zenoh-mode", "router", "--zenoh-listen", "tcp/0.0.0.0:7447"])
+    with pytest.raises(ConfigError):
+        endpoint_from_args(ns)
+    ns = p.parse_args(["--zenoh-mode", "router", "--zenoh-listen", "tcp/0.0.0.0:7447", "--zenoh-allow-all-interfaces"])
+    assert endpoint_from_args(ns).listen == ("tcp/0.0.0.0:7447",)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--zenoh-mode", "server"])
+    q = argparse.ArgumentParser()
+    add_zenoh_args(q, default_mode="client")
+    assert endpoint_from_args(q.parse_args([])).connect == ("tcp/127.0.0.1:7447",)
+
+
+def test_config_file_is_loaded_then_overridden(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "router", scouting: { multicast: { enabled: true } }, queries_default_timeout: 1234 }')
+    e = ZenohEndpoint(mode="peer", config_file=str(f))
+    assert cfg(e, "mode") == "peer" and cfg(e, "scouting/multicast/enabled") is False
+    assert cfg(e, "queries_default_timeout") == 1234
+    with pytest.raises(ConfigError, match="--zenoh-config"):
+        ZenohEndpoint(config_file=str(tmp_path / "missing.json5")).to_config()
+
+
+def test_free_tcp_port_is_bindable_on_loopback():
+    port = free_tcp_port()
+    assert 0 < port < 65536
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+def test_a_client_without_a_router_is_a_user_error():
+    with pytest.raises(ZenohOpenError, match="cannot open Zenoh session") as info:
+        ZenohBus(ZenohEndpoint.client(free_tcp_port()))
+    assert isinstance(info.value, UserError)
+
+
+def test_a_listening_peer_listens_on_loopback_only(run_id):
+    port = free_tcp_port()
+    with ZenohBus(ZenohEndpoint.peer_listening(port)) as a:
+        links = []
+        with ZenohBus(ZenohEndpoint.peer_connecting(port)) as b:
+            sub = a.subscribe(keys.all_keys(run_id))
+            b.wait_for_subscribers(keys.tick_key(run_id))
+            b.publish(keys.tick_key(run_id), b"t")
+            assert sub.get(5) == (keys.tick_key(run_id), b"t")
+            links = [(str(link.src), str(link.dst)) for link in a.session.info.links()]
+        assert links and all("127.0.0.1" in src and "127.0.0.1" in dst for src, dst in links)
