@@ -321,8 +321,13 @@ class Codec:
         values = list(msg.values)
         if len(values) != w * h:
             raise ValueError(f"SensorPatch.values has {len(values)} entries, width*height = {w * h}")
-        for i, v in enumerate(values):
-            _check_int(f"SensorPatch.values[{i}]", v, 0, self.phi_max)
+        try:
+            ok = max(bytes(values)) <= self.phi_max
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:  # find the offender for the message
+            for i, v in enumerate(values):
+                _check_int(f"SensorPatch.values[{i}]", v, 0, self.phi_max)
         per = PATCH_VALUES_PER_FRAME
         parts = math.ceil(w * h / per)
         if parts > MAX_PARTS:
