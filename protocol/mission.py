@@ -311,14 +311,19 @@ class MissionServer:
         self.current_seq = seq
         return True
 
-    def mission_current(self, mission_state: int | None = None, mission_mode: int = 0) -> Any:
-        """A MISSION_CURRENT for the current item (broadcast it on change and periodically)."""
+    def mission_current(self, mission_state: int | None = None, mission_mode: int = 0,
+                        seq: int | None = None) -> Any:
+        """A MISSION_CURRENT for the current item (broadcast it on change and periodically).
+
+        ``seq`` overrides :attr:`current_seq`, e.g. ``seq == total`` once the
+        mission is finished, which MAVSDK reads as "mission complete".
+        """
         n = len(self._missions.get(MISSION_TYPE_MISSION, []))
         if mission_state is None:
             mission_state = MISSION_STATE_UNKNOWN if n else MISSION_STATE_NO_MISSION
         # total: UINT16_MAX means "no mission on the vehicle" (common.xml).
         return self.mav.MAVLink_mission_current_message(
-            self.current_seq, n if n else _UINT16_MAX, mission_state, mission_mode)
+            self.current_seq if seq is None else seq, n if n else _UINT16_MAX, mission_state, mission_mode)
 
     def item_reached(self, seq: int) -> Any:
         """A MISSION_ITEM_REACHED for ``seq`` (broadcast it when the vehicle reaches an item)."""
@@ -339,25 +344,36 @@ class MissionServer:
         t = self._transfer
         if t is None or now < t.deadline:
             return []
+        if t.kind == "upload" and t.retries < self.max_retries:
+            t.retries += 1
+            t.deadline = now + self.item_timeout_s
+            return [self._request(t)]
+        return self._expire(now)
+
+    def _expire(self, now: float) -> list[Any]:
+        """End a transfer whose peer has been silent for good."""
+        t = self._transfer
+        if t is None or now < t.deadline:
+            return []
         if t.kind == "download":
             # The client drives a download; silence means it has gone.
             self._transfer = None
             return []
         if t.retries < self.max_retries:
-            t.retries += 1
-            t.deadline = now + self.item_timeout_s
-            return [self._request(t)]
+            return []
         self._transfer = None
         return [self._ack(t.peer, MISSION_OPERATION_CANCELLED, t.mission_type)]
 
     def handle(self, msg: Any, now: float) -> list[Any]:
-        """React to one received message; returns the replies."""
-        out = self.poll(now)
+        """React to one received message; returns the replies (and any retries due)."""
+        # A dead transfer must not make us deny a new peer; but retries are
+        # sent after the message, which may make them unnecessary.
+        out = self._expire(now)
         kind = msg.get_type()
-        if kind not in _MISSION_MSG_TYPES or not _targets_me(msg, self.system_id, self.component_id):
-            return out
-        handler = getattr(self, "_on_" + kind.lower().removeprefix("mission_"))
-        return out + handler(msg, _peer_of(msg), now)
+        if kind in _MISSION_MSG_TYPES and _targets_me(msg, self.system_id, self.component_id):
+            handler = getattr(self, "_on_" + kind.lower().removeprefix("mission_"))
+            out += handler(msg, _peer_of(msg), now)
+        return out + self.poll(now)
 
     # -- message builders -----------------------------------------------------
 
@@ -645,29 +661,32 @@ class MissionClient:
                 and _targets_me(msg, self.system_id, self.component_id))
 
     def handle(self, msg: Any, now: float) -> list[Any]:
-        """React to one received message; returns the replies."""
-        out = self.poll(now)
+        """React to one received message; returns the replies (and any retries due)."""
+        # The message first: an answer arriving at the deadline still counts.
+        return self._dispatch(msg, now) + self.poll(now)
+
+    def _dispatch(self, msg: Any, now: float) -> list[Any]:
         kind = msg.get_type()
         if kind not in _MISSION_MSG_TYPES or not self._from_target(msg):
-            return out
+            return []
         if _mission_type_of(msg) != self.mission_type:
-            return out
+            return []
         if self.state is TransferState.DONE and self._op == "download":
             # Our final ACK was lost and the vehicle resent the last item.
             if kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and self.items and msg.seq == len(self.items) - 1:
-                return out + [self._ack(MISSION_ACCEPTED)]
-            return out
+                return [self._ack(MISSION_ACCEPTED)]
+            return []
         if self.state is not TransferState.IN_PROGRESS:
-            return out
+            return []
         if kind == "MISSION_ACK":
-            return out + self._on_ack(msg)
+            return self._on_ack(msg)
         if self._op == "upload" and kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
-            return out + self._on_request(msg, now)
+            return self._on_request(msg, now)
         if self._op == "download" and kind == "MISSION_COUNT":
-            return out + self._on_count(msg, now)
+            return self._on_count(msg, now)
         if self._op == "download" and kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
-            return out + self._on_item(msg, now)
-        return out
+            return self._on_item(msg, now)
+        return []
 
     def _on_ack(self, msg: Any) -> list[Any]:
         if msg.type != MISSION_ACCEPTED:

@@ -135,12 +135,15 @@ def test_off_map_raises(f, u, v):
     ox, oy = f.origin_xy
     east = ox + u * f.width * f.resolution_m
     north = oy + v * f.height * f.resolution_m
-    inside = 0.0 <= (east - ox) / f.resolution_m < f.width and 0.0 <= (north - oy) / f.resolution_m < f.height
-    if inside:
+    fx, fy = (east - ox) / f.resolution_m, (north - oy) / f.resolution_m
+    if 0.0 <= fx < f.width and 0.0 <= fy < f.height:
         f.local_ned_to_cell(north, east)
-    else:
-        with pytest.raises(ValueError, match="off the"):
-            f.local_ned_to_cell(north, east)
+        return
+    with pytest.raises(ValueError, match="off the"):
+        f.local_ned_to_cell(north, east)
+    # Through degrees a point exactly on the map's edge may land on either side.
+    eps = 1e-6
+    if fx < -eps or fx > f.width + eps or fy < -eps or fy > f.height + eps:
         lat, lon = f.local_ned_to_global(north, east)
         with pytest.raises(ValueError, match="off the"):
             f.global_to_cell(lat, lon)

@@ -142,7 +142,8 @@ def test_legacy_mission_item_is_scaled_to_ints(net):
     it = MissionItem.from_msg(net.carry(loc, GCS, VEH))
     assert (it.x, it.y, it.z) == (50000, -25000, -10.0)
     raw = M.MAVLink_mission_item_message(1, 1, 2, FRAME_MISSION, 178, 0, 1, 0, 0, 0, 0, 3.0, 4.0, 0.0)
-    assert (MissionItem.from_msg(net.carry(raw, GCS, VEH)).x, MissionItem.from_msg(raw).y) == (3, 4)
+    it = MissionItem.from_msg(net.carry(raw, GCS, VEH))
+    assert (it.x, it.y) == (3, 4)
     bad = M.MAVLink_mission_item_message(1, 1, 0, FRAME_GLOBAL_RELATIVE_ALT, 16, 0, 1, 0, 0, 0, 0,
                                          math.nan, 8.5, 20.0)
     with pytest.raises(InvalidItem) as exc:
@@ -252,6 +253,17 @@ def test_server_out_of_sequence_items(net):
     assert v.server.items() == ITEMS
 
 
+def test_server_restarts_on_a_repeated_count(net):
+    # The GCS resends MISSION_COUNT when it did not hear our first request.
+    v = Vehicle(net)
+    v.send(count(3), 0.0)
+    v.send(ITEMS[0].to_msg(M, *VEH), 0.1)
+    assert_msg(v.send(count(2), 1.6)[0], "MISSION_REQUEST_INT", seq=0)
+    v.send(ITEMS[0].to_msg(M, *VEH), 1.7)
+    assert_msg(v.send(ITEMS[1].to_msg(M, *VEH), 1.8)[0], "MISSION_ACK", type=M.MAV_MISSION_ACCEPTED)
+    assert v.server.items() == ITEMS[:2]
+
+
 def test_server_reacks_when_final_ack_is_lost(net):
     v = Vehicle(net)
     assert_msg(upload(v, ITEMS), "MISSION_ACK", type=M.MAV_MISSION_ACCEPTED)
@@ -310,7 +322,7 @@ def test_server_zero_item_mission(net):
 def test_server_mission_types_are_echoed_and_stored_apart(net):
     v = Vehicle(net)
     v.server.load(ITEMS)
-    fence = [MissionItem(i, FRAME_GLOBAL_INT := 5, 5001, 0, 1, 4.0, 0, 0, 0, 10 * i, 20 * i, 0.0)
+    fence = [MissionItem(i, M.MAV_FRAME_GLOBAL_INT, 5001, 0, 1, 4.0, 0, 0, 0, 10 * i, 20 * i, 0.0)
              for i in range(4)]
     assert_msg(upload(v, fence, mtype=FENCE), "MISSION_ACK", type=M.MAV_MISSION_ACCEPTED, mission_type=FENCE)
     assert v.server.items(FENCE) == [replace(f, mission_type=FENCE) for f in fence]
@@ -390,6 +402,7 @@ def test_server_set_current_and_progress_messages(net):
     assert_msg(net.carry(v.server.item_reached(1), VEH, GCS), "MISSION_ITEM_REACHED", seq=1)
     assert_msg(net.carry(v.server.mission_current(M.MISSION_STATE_ACTIVE), VEH, GCS), "MISSION_CURRENT",
                seq=2, total=3, mission_state=M.MISSION_STATE_ACTIVE)
+    assert_msg(v.server.mission_current(M.MISSION_STATE_COMPLETE, seq=3), "MISSION_CURRENT", seq=3, total=3)
     # An upload makes the item flagged `current` (or item 0) current.
     upload(v, [ITEMS[0], replace(ITEMS[1], current=1)])
     assert v.server.current_seq == 1
@@ -434,7 +447,9 @@ def test_client_normal_upload(net):
     assert_msg(c, "MISSION_COUNT", count=3, target_system=1, target_component=1, mission_type=MISSION)
     assert g.client.state is TransferState.IN_PROGRESS
     for seq in range(3):
-        (it,) = g.send(to_gcs("mission_request_int", seq, MISSION), 0.1 * (seq + 1))
+        # The legacy MISSION_REQUEST is answered with MISSION_ITEM_INT as well.
+        kind = "mission_request" if seq == 1 else "mission_request_int"
+        (it,) = g.send(to_gcs(kind, seq, MISSION), 0.1 * (seq + 1))
         assert_msg(it, "MISSION_ITEM_INT", seq=seq, target_system=1)
         assert MissionItem.from_msg(it) == ITEMS[seq]
     assert g.send(to_gcs("mission_ack", M.MAV_MISSION_ACCEPTED, MISSION), 0.5) == []
