@@ -73,9 +73,26 @@ class Seeker:
         self.received = np.zeros(self.shape, dtype=bool)
         self.trajectory = [self.start]
 
+    failed: bool = field(init=False, default=False)
+    """Gave up: its belief holds no path to the goal (permanent, see check_status)."""
+
     @property
     def arrived(self) -> bool:
         return self.pos == self.goal
+
+    @property
+    def active(self) -> bool:
+        """In R_a(t): neither arrived nor given up."""
+        return not self.arrived and not self.failed
+
+    def check_status(self) -> None:
+        """After sensing: give up for good when the belief has no path to the goal.
+
+        Unknown cells are planned as traversable (phi_u <= phi_obs), so new
+        knowledge can only remove paths: a seeker with none now never gets one.
+        """
+        if self.active and self.next_cell() is None:
+            self.failed = True
 
     def _merge(self, cells: Iterable[CellValue], mask: np.ndarray) -> int:
         h, w = self.shape
@@ -133,9 +150,9 @@ class Seeker:
         self.pos = pos
         self.trajectory.append(pos)
 
-    def blocked(self, cell: Cell, occupancy: int) -> None:
-        """The vehicle refused to enter ``cell``: it is an obstacle."""
-        self._merge([(occupancy, cell[0], cell[1])], self.sensed)
+    def blocked(self, cell: Cell) -> None:
+        """The vehicle refused to enter ``cell``: it is an obstacle (known as phi_max)."""
+        self._merge([(self.params.phi_max, cell[0], cell[1])], self.sensed)
 
     def travelled_cost(self) -> float:
         """Eq. (3) over the trajectory, with the occupancy the seeker sensed on the way."""

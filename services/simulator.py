@@ -4,13 +4,15 @@ Step order (one step = one period unit; documented in docs/decisions.md):
 
 1. **sense** — the supporter senses its n_h x n_h window, every seeker its
    n_s x n_s window, at their current cells (ground truth from the world);
-2. **arrive** — seekers standing on their goal leave the active set R_a(t);
-   the run ends when R_a is empty or the step limit is reached;
-3. **request** — every active seeker plans pi_hat on its belief (eq. 4) and,
-   when the framework uses requests (FI₁, MILP₀, MILP₁), sends
-   (eps, rho) of eqs. (5)-(6) to the supporter;
+2. **arrive** — seekers standing on their goal leave the active set R_a(t),
+   and so does a seeker whose belief holds no path to its goal (it gives up:
+   unknown cells are planned as traversable, so more knowledge can only remove
+   paths); the run ends when R_a is empty or the step limit is reached;
+3. **request** — every active seeker plans pi_hat on its belief (eq. 4) and
+   sends (eps, rho) of eqs. (5)-(6) to the supporter (every framework but UI);
 4. **support** — the supporter decides where to fly (eqs. 8-12, index 1 only)
-   and what to send (FI: its current observation; MILP: eqs. 12-15), every T steps;
+   and what to send (FI: its current observation; MILP: eqs. 12-15, every T
+   steps): exactly one map-cell message per active seeker, possibly empty;
 5. **receive** — seekers merge the received cells (they count as known);
 6. **move** — each active seeker re-plans when its belief changed and moves
    one cell (4-connected); then the supporter moves one cell (8-connected).
@@ -155,7 +157,6 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
     budget = budget_cells if policy == "milp" else None
     supporter = Supporter(shape, team.supporter, p, [s.sid for s in seekers], exploration, policy,
                           budget, b0) if policy != "none" else None
-    uses_requests = policy == "milp" or (policy == "fi" and exploration == "utility")
     steps_taken = {s.sid: 0 for s in seekers}
     step = 0
     for step in range(sc.max_steps + 1):
@@ -163,22 +164,21 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
         if supporter is not None:
             supporter.observe(world.sense(SUPPORTER_ID, step, supporter.pos, p.n_h).cells())
         for s in seekers:
-            if not s.arrived:
+            if s.active:
                 s.observe(world.sense(s.sid, step, s.pos, p.n_s).cells())
-        # 2. arrive
-        active = [s for s in seekers if not s.arrived]
-        # A seeker whose belief has no path to its goal stays stuck for good:
-        # unknown cells are already planned as traversable, so more knowledge
-        # can only remove paths. Stop when nobody can move any more.
-        if not active or step == sc.max_steps or all(s.next_cell() is None for s in active):
+        # 2. arrive (or give up)
+        for s in seekers:
+            s.check_status()
+        active = [s for s in seekers if s.active]
+        if not active or step == sc.max_steps:
             break
         # 3. request
-        if supporter is not None and uses_requests:
+        if supporter is not None:
             for s in active:
                 transport.send_request(s.request(step))
         # 4. support
         if supporter is not None:
-            requests = transport.collect_requests(step) if uses_requests else {}
+            requests = transport.collect_requests(step)
             msgs, report = supporter.step(step, requests, [s.sid for s in active])
             for m in msgs:
                 transport.send_cells(m)
@@ -196,7 +196,7 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
                 s.moved(new)
                 steps_taken[s.sid] += 1
             else:
-                s.blocked(target, int(sc.occ[target[1], target[0]]))
+                s.blocked(target)
         if supporter is not None:
             new, ok = world.air_move(supporter.pos, supporter.next_cell())
             supporter.moved(new)

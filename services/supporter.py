@@ -95,6 +95,12 @@ class Supporter:
                 out = self._send_fi(step, active)
             else:
                 out = self._send_milp(step, requests, active, report)
+        if self.policy != "none":
+            # Exactly one message per active seeker and step, possibly empty: a
+            # seeker in lockstep knows the supporter is done with it this step.
+            have = {m.seeker for m in out}
+            out += [MapCells(sid, step, self.b0, (), self._seq[sid]) for sid in active if sid not in have]
+            out.sort(key=lambda m: m.seeker)
         report.mode = self.nav.mode
         return out, report
 
