@@ -218,7 +218,11 @@ class Codec:
         Raises ValueError (one line, naming the field) if the value cannot be
         sent; nothing is consumed (sequence numbers stay) in that case.
         """
-        return [self.encode_mavlink(m) for m in self.to_mavlink(msg)]
+        try:
+            msgs = self.to_mavlink(msg)
+        except (TypeError, IndexError) as exc:  # e.g. a goal that is not an (x, y) pair
+            raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
+        return [self.encode_mavlink(m) for m in msgs]
 
     def to_mavlink(self, msg: Any) -> list[Any]:
         """The pymavlink message objects for ``msg`` (validated, not yet packed)."""
@@ -373,7 +377,19 @@ class Decoder:
     part arrives) and standard pymavlink messages for non-flysend ids.
 
     Rejected input is counted in ``rejections`` (see ``REJECTION_REASONS``)
-    and passed to ``on_reject(reason, frame_bytes)`` if given.
+    and passed to ``on_reject(reason, frame_bytes)`` if given (``b""`` for an
+    expired ``incomplete`` set).
+
+    Each ``feed`` is one datagram: a frame cut at its end is dropped as
+    ``truncated``, not buffered for the next call (the buses carry whole
+    frames). Not thread-safe: feed it from one thread (e.g. the event loop
+    that Zenoh callbacks hand samples to).
+
+    ``map_size=(W, H)`` rejects cells, goals, way-points and patch windows
+    outside the map, and more way-points in one request than the map has
+    cells; ``max_waypoints`` caps them further. With ``signing``, unsigned,
+    wrongly signed and replayed frames are rejected; a frame's signing
+    timestamp is recorded only once the whole frame is accepted.
     """
 
     def __init__(

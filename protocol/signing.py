@@ -72,14 +72,16 @@ class SigningConfig:
     """
 
     key: bytes
-    link_id: int = 0
-    timestamp_fn: Callable[[], int] = lambda: 0
+    link_id: int
+    timestamp_fn: Callable[[], int]
 
     def __post_init__(self) -> None:
         if not isinstance(self.key, (bytes, bytearray)) or len(self.key) != KEY_BYTES:
             raise ValueError(f"SigningConfig: key must be {KEY_BYTES} bytes")
         if not isinstance(self.link_id, int) or not 0 <= self.link_id <= 255:
             raise ValueError(f"SigningConfig: link_id={self.link_id!r} must be 0..255")
+        if not callable(self.timestamp_fn):
+            raise ValueError("SigningConfig: timestamp_fn must be callable (returns 10 us ticks)")
 
 
 def signature(key: bytes, frame_without_sig: bytes | bytearray | memoryview) -> bytes:

@@ -366,6 +366,8 @@ def test_map_cells_header_restores_trimmed_zeros():
         (StepTick(-1), "step"),
         (StepDone(1, 1, 9), "status"),
         (CellsAck(1, 1, 2**32), "bitmap"),
+        (PathRequest(1, 1, 0.5, 7, ()), "cannot encode PathRequest"),
+        (MapCells(1, 1, 17, (5,)), "MapCells.cells\\[0\\]"),
         ("hello", "cannot encode"),
     ],
 )
@@ -653,3 +655,5 @@ def test_signing_config_validates():
         SigningConfig(b"short", 0, lambda: 0)
     with pytest.raises(ValueError, match="link_id"):
         SigningConfig(KEY, 256, lambda: 0)
+    with pytest.raises(ValueError, match="timestamp_fn"):
+        SigningConfig(KEY, 0, 5)
