@@ -50,7 +50,7 @@ MSG_ID_STEP = 54003
 MSG_ID_STEP_DONE = 54004
 MSG_ID_CELLS_ACK = 54005
 
-WAYPOINTS_PER_FRAME = 59
+WAYPOINTS_PER_FRAME = 58
 """Length of FLYSEND_PATH_REQUEST's wp_x / wp_y arrays."""
 CELL_DATA_BYTES = 244
 """Length of FLYSEND_MAP_CELLS's data array."""
@@ -573,7 +573,7 @@ class Decoder:
         for x, y in wps:
             self._check_cell(x, y)
         stream = (MSG_ID_PATH_REQUEST, sysid, compid, m.seeker)
-        header = (struct.pack("<f", eps), m.goal_x, m.goal_y)
+        header = (struct.pack("<d", eps), m.goal_x, m.goal_y)
         done = self._assemble(stream, (m.step,), m.step, header, m.part, m.part_count, wps)
         if done is None:
             return None

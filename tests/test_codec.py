@@ -187,7 +187,7 @@ u8 = st.integers(0, 255)
 u32 = st.integers(0, 2**32 - 1)
 coord = st.integers(0, W - 1)
 cell = st.tuples(coord, coord)
-eps = st.floats(0.0, 1.0, width=32)
+eps = st.floats(0.0, 1.0)
 
 path_requests = st.builds(
     PathRequest, u8, u32, eps, cell, st.lists(cell, max_size=200).map(tuple)
@@ -257,6 +257,12 @@ def test_map_cells_roundtrip_split_and_bit_exact_size(msg):
 def test_sensor_patch_roundtrip_and_split(patch):
     frames = roundtrip(patch, map_size=(64, 64))
     assert len(frames) == math.ceil(patch.width * patch.height / PATCH_VALUES_PER_FRAME)
+
+
+def test_epsilon_arrives_exactly():
+    """eps (eq. 6) feeds the MILP (eq. 15): the bus must not round it."""
+    req = PathRequest(1, 0, 5 / 6, (13, 15), ((13, 1), (13, 4)))
+    roundtrip(req)
 
 
 def test_15x15_patch_is_one_frame():
@@ -355,7 +361,7 @@ def test_map_cells_header_restores_trimmed_zeros():
         (PathRequest(1, 1, 1.5, (0, 0), ()), "epsilon"),
         (PathRequest(256, 1, 0.5, (0, 0), ()), "seeker"),
         (PathRequest(1, 1, 0.5, (0, 70000), ()), "goal y"),
-        (PathRequest(1, 1, 0.5, (0, 0), ((0, 0),) * (59 * 255 + 1)), "waypoints"),
+        (PathRequest(1, 1, 0.5, (0, 0), ((0, 0),) * (58 * 255 + 1)), "waypoints"),
         (MapCells(1, 1, 19, ((1, 1, 1),)), "b0"),
         (MapCells(1, 1, 17, ((101, 1, 1),)), "occupancy"),
         (MapCells(1, 1, 17, ((1, 32, 1),)), "x=32"),
@@ -419,7 +425,7 @@ def bad_frames(enc):
     unknown[7:10] = (60999).to_bytes(3, "little")
     flags = bytearray(good)
     flags[2] = 0x02
-    zero8 = [0] * 59
+    zero8 = [0] * 58
     nan_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, float("nan"), 1, 1, 0, 1, 0, zero8, zero8))
     big_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, 1.25, 1, 1, 0, 1, 0, zero8, zero8))
     neg_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, -0.01, 1, 1, 0, 1, 0, zero8, zero8))
@@ -514,7 +520,7 @@ def test_too_many_waypoints_across_parts_and_max_waypoints(pair):
     req = PathRequest(1, 2, 0.5, (3, 3), tuple((i % 10, i // 10 % 10) for i in range(120)))
     f0, f1, f2 = enc.encode(req)
     assert dec.feed(f0) == [] and dec.feed(f1) == [] and dec.feed(f2) == []
-    assert dec.rejections == {"too_many_waypoints": 1}  # 59 + 59 > 100; f2 (2) still fits
+    assert dec.rejections == {"too_many_waypoints": 1}  # 58 + 58 > 100; f2 (4) still fits
     assert dec.expire(3) == 1 and dec.rejections["incomplete"] == 1 and dec.pending == 0
     capped = Decoder(flysend, cell_codec=CC17, max_waypoints=5)
     assert capped.waypoint_limit == 5

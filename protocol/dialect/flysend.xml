@@ -39,15 +39,15 @@
       <description>A seeker's path data rho(pi_hat, m) (paper eq. 5) and path-uncertainty fraction epsilon (eq. 6), sent to the supporter. A request whose way-points do not fit one payload is split over PART_COUNT frames that share SEEKER and STEP.</description>
       <field type="uint8_t" name="seeker">Seeker id.</field>
       <field type="uint32_t" name="step">Lockstep step the request belongs to.</field>
-      <field type="float" name="epsilon">Path-uncertainty fraction, in [0, 1].</field>
+      <field type="double" name="epsilon">Path-uncertainty fraction, in [0, 1] (double: the value arrives exactly as computed).</field>
       <field type="uint16_t" name="goal_x">Goal cell x (0-indexed).</field>
       <field type="uint16_t" name="goal_y">Goal cell y (0-indexed).</field>
       <field type="uint8_t" name="part">Index of this part, 0 .. part_count - 1.</field>
       <field type="uint8_t" name="part_count">Number of parts of the request (at least 1).</field>
-      <field type="uint8_t" name="count">Number of way-points in this part (at most 59).</field>
+      <field type="uint8_t" name="count">Number of way-points in this part (at most 58).</field>
       <extensions/>
-      <field type="uint16_t[59]" name="wp_x">Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used.</field>
-      <field type="uint16_t[59]" name="wp_y">Way-point y (0-indexed); the first COUNT entries are used.</field>
+      <field type="uint16_t[58]" name="wp_x">Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used.</field>
+      <field type="uint16_t[58]" name="wp_y">Way-point y (0-indexed); the first COUNT entries are used.</field>
     </message>
     <message id="54001" name="FLYSEND_MAP_CELLS">
       <description>Map cells (o, x, y) from the supporter to one seeker, each packed into exactly b0 bits, MSB first. A message that does not fit one payload is split over PART_COUNT frames that share SEEKER, STEP and SEQ; its cells are the parts' cells in part order.</description>
