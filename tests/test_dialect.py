@@ -104,3 +104,19 @@ def test_every_payload_fits_255_bytes_and_arrays_sit_last_on_the_wire():
         array_names = [n for n, a in zip(cls.fieldnames, cls.array_lengths) if a]
         if array_names:
             assert order[-len(array_names):] == [n for n in order if n in array_names], cls.msgname
+
+
+def test_generate_command_writes_the_module(tmp_path, capsys):
+    from protocol.dialect.generate import main
+
+    out = tmp_path / "sub" / "bindings.py"
+    assert main(["--output", str(out)]) == 0
+    assert out.read_bytes() == MODULE.read_bytes()
+    assert "wrote" in capsys.readouterr().err
+
+
+def test_generate_reports_a_broken_xml(tmp_path):
+    bad = tmp_path / "flysend.xml"
+    bad.write_text(XML.read_text().replace('name="seeker"', 'name="class"', 1))
+    with pytest.raises(RuntimeError, match="mavgen failed"):
+        generate(tmp_path / "out.py", xml=bad)
