@@ -518,6 +518,8 @@ class Decoder:
         value = self._value(m, msgid, frame[5], frame[6])
         if commit_ts is not None:
             self._stream_ts[commit_ts[0]] = commit_ts[1]
+            if value is m:  # pymavlink only marks frames it verified itself
+                m._signed, m._link_id = True, frame[-13]
         self.accepted += 1
         self.accepted_bytes += len(frame)
         return value

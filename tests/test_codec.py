@@ -606,6 +606,13 @@ def test_unsigned_wrong_key_tampered_and_replayed_frames_are_rejected():
     assert dec.feed(enc.encode(StepTick(5))[0]) == [StepTick(5)]
 
 
+def test_verified_standard_messages_are_marked_signed():
+    now = [10]
+    enc, dec = signed_pair(now)
+    (m,) = dec.feed(enc.encode_mavlink(flysend.MAVLink_heartbeat_message(2, 0, 0, 0, 4, 3)))
+    assert m.get_signed() and m.get_link_id() == 2
+
+
 def test_a_forged_high_timestamp_does_not_lock_out_the_real_sender():
     """pymavlink records a stream's timestamp before checking the signature; we do not."""
     now = [1_000_000]
