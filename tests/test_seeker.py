@@ -145,6 +145,23 @@ def test_walled_in_goal_stays_put():
 def test_blocked_marks_obstacle():
     s = make(shape=(1, 3), start=(0, 0), goal=(2, 0))
     assert s.next_cell() == (1, 0)
-    s.blocked((1, 0), 90)
-    assert s.known[0, 1] and s.belief[0, 1] == 90
+    s.blocked((1, 0))
+    assert s.known[0, 1] and s.belief[0, 1] == s.params.phi_max  # an obstacle, as phi_max
     assert s.next_cell() is None  # 1-wide corridor: no other way
+
+
+def test_gives_up_when_the_belief_has_no_path():
+    s = make(shape=(3, 3), start=(0, 0), goal=(2, 2))
+    s.check_status()
+    assert s.active and not s.failed
+    s.receive([(100, 1, 2)])
+    s.check_status()
+    assert s.active  # the other neighbour of the goal is still unknown
+    s.receive([(100, 2, 1)])
+    s.check_status()
+    assert s.failed and not s.active and not s.arrived
+    # arrival is not failure
+    t = make(shape=(1, 2), start=(0, 0), goal=(1, 0))
+    t.moved((1, 0))
+    t.check_status()
+    assert t.arrived and not t.failed and not t.active

@@ -90,10 +90,12 @@ def test_ui_sends_nothing(runs):
     assert all(s.cells_received == 0 and not s.received.any() for s in r.seekers)
 
 
-def test_requests_only_where_the_framework_uses_them(runs):
-    assert runs["fi0"][1].requests == []
-    for fw in ("fi1", "milp0", "milp1"):
-        assert runs[fw][1].requests
+def test_requests_in_every_framework_but_ui(runs):
+    for fw in ("fi0", "fi1", "milp0", "milp1"):
+        r, tr = runs[fw]
+        steps = [q.step for q in tr.requests]
+        # one request per active seeker per step
+        assert len(steps) == sum(s.steps for s in r.seekers)
 
 
 @pytest.mark.parametrize("idx", ["0", "1"])
@@ -129,7 +131,7 @@ def test_fi_sends_its_window_to_every_active_seeker_each_step(runs, fw):
         active = sum(1 for s in r.seekers if s.steps > t)  # every active seeker moves each step
         expected += area * active
         msgs = [m for m in tr.sent if m.step == t]
-        assert len(msgs) == active
+        assert len(msgs) == active and all(len(m.cells) == area for m in msgs)
     assert r.cells_sent == expected
 
 
@@ -179,11 +181,8 @@ def test_motion_rules_and_true_costs(runs, fw):
             assert 0 <= b[0] < 16 and 0 <= b[1] < 16
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: with n_s = 1 the seeker's cost misses o_G: services/seeker.py travelled_cost sums "
-    "the belief, and services/simulator.py never senses for an arrived seeker, so the goal "
-    "cell keeps belief 0 (eq. 3 on the true map is asked for by docs/decisions.md)"))
 def test_true_costs_with_a_one_cell_sensor():
+    """With n_s = 1 the goal cell is known only once the seeker stands on it; its o_G still counts."""
     r = run_simulation(scenario(Params(n_s=1)), "ui")
     occ = terrain16()
     assert r.all_reached

@@ -63,7 +63,7 @@ def test_fi_sends_current_observation_to_every_active_seeker_every_step():
     assert len(msgs) == 1 and len(msgs[0].cells) == 6
 
 
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "BUG: services/supporter.py Supporter.step gates FI on step % T == 0 and sends only the "
     "current observation, so with T > 1 the observations of the other steps are never sent; "
     "the paper's FI sends all observations at every time step"))
@@ -75,14 +75,14 @@ def test_fi_ignores_the_period_t():
         obs = window(occ, pos, 3)
         sup.observe(obs)
         msgs, _ = sup.step(step, {}, [1])
-        assert msgs and all(list(m.cells) == obs for m in msgs)
+        assert [list(m.cells) for m in msgs] == [obs]
 
 
 def test_ui_policy_sends_nothing():
     sup = Supporter((5, 5), (2, 2), Params(), [1], "default", "none")
     sup.observe(window(np.zeros((5, 5), dtype=np.int16), (2, 2), 7))
     req = PathRequest(1, 0, 1.0, (4, 4), ((4, 4),))
-    assert sup.step(0, {1: req}, [1])[0] == [] and sup.cells_sent == 0
+    assert sup.step(0, {1: req}, [1])[0] == [] and sup.cells_sent == 0  # UI: no messages at all
 
 
 def test_constructor_rejects_bad_arguments():
@@ -137,8 +137,9 @@ def test_milp_budget_no_resend_only_explored_top_voi(run, exploration):
         n = sum(len(m.cells) for m in msgs)
         assert n <= budget  # never more than B / b0 cells per period, all seekers together
         served = [sid for sid in active if sid in reqs]
-        assert sorted(m.seeker for m in msgs) == sorted(set(m.seeker for m in msgs))
-        assert set(m.seeker for m in msgs) <= set(served)
+        # exactly one message per active seeker (empty when nothing is sent)
+        assert [m.seeker for m in msgs] == sorted(active)
+        assert {m.seeker for m in msgs if m.cells} <= set(served)
         assert sorted(report.allocation) == sorted(served)
         for sid in served:
             req = reqs[sid]
@@ -187,7 +188,7 @@ def test_milp_hand_checked_small_case():
     msgs, rep = sup.step(1, {1: req}, [1])
     assert [c for m in msgs for c in m.cells] == [(20, 3, 0)]  # only what is left
     msgs, rep = sup.step(2, {1: req}, [1])
-    assert msgs == [] and rep.informative == {1: 0}
+    assert [m.cells for m in msgs] == [()] and rep.informative == {1: 0}
     assert sup.cells_sent == 3
 
 
@@ -200,7 +201,7 @@ def test_milp_respects_period_t():
         sup.observe(window(occ, (step, step), 3))
         req = PathRequest(1, step, 1.0, (11, 11), ((step, step),))
         msgs, _ = sup.step(step, {1: req}, [1])
-        if msgs:
+        if any(m.cells for m in msgs):
             send_steps.append(step)
             assert sum(len(m.cells) for m in msgs) <= 2
     assert send_steps == [0, 3, 6, 9]
@@ -211,8 +212,31 @@ def test_milp_skips_seekers_without_request():
     sup = Supporter((5, 5), (2, 2), Params(n_h=5), [1, 2], "default", "milp", budget_cells=10)
     sup.observe(window(occ, (2, 2), 5))
     msgs, rep = sup.step(0, {2: PathRequest(2, 0, 1.0, (0, 0), ())}, [1, 2])
-    assert [m.seeker for m in msgs] == [2] and list(rep.allocation) == [2]
+    assert [(m.seeker, len(m.cells)) for m in msgs] == [(1, 0), (2, 10)]
+    assert list(rep.allocation) == [2]
     assert sum(len(m.cells) for m in msgs) == 10
+
+
+def test_message_numbering_per_seeker():
+    """One message per active seeker per step; (step, seq) never repeats for a seeker."""
+    rng = np.random.default_rng(11)
+    occ = rng.choice([0, 100], size=(10, 10)).astype(np.int16)
+    sup = Supporter((10, 10), (0, 0), Params(n_h=3), [1, 2], "default", "milp", budget_cells=3)
+    seen = {1: set(), 2: set()}
+    nonempty_seqs = {1: [], 2: []}
+    for step in range(12):
+        sup.observe(window(occ, (step % 10, step % 10), 3))
+        reqs = {1: PathRequest(1, step, 1.0, (9, 9), ((step % 10, step % 10),))}
+        active = [1, 2] if step < 6 else [2]
+        msgs, _ = sup.step(step, reqs, active)
+        assert [m.seeker for m in msgs] == active
+        for m in msgs:
+            assert (m.step, m.seq) not in seen[m.seeker]
+            seen[m.seeker].add((m.step, m.seq))
+            if m.cells:
+                nonempty_seqs[m.seeker].append(m.seq)
+    for seqs in nonempty_seqs.values():
+        assert seqs == list(range(len(seqs)))  # messages that carry cells: 0, 1, 2, ...
 
 
 # --- where to fly, through the supporter ------------------------------------
