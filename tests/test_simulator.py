@@ -173,6 +173,10 @@ def test_motion_rules_and_true_costs(runs, fw):
             assert occ[b[1], b[0]] <= p.phi_obs  # never onto an obstacle
         true = sum(float(occ[y, x]) + p.lambda1 for x, y in s.trajectory[1:])  # eq. (3), TRUE map
         assert s.cost == pytest.approx(true)
+        # sensed and received cells are ground truth; sensed covers the n_s window along the way
+        np.testing.assert_array_equal(s.belief[s.known], occ[s.known])
+        assert s.known.sum() == (s.sensed | s.received).sum()
+        assert all(s.sensed[y, x] for x, y in s.trajectory)
     traj = r.supporter_trajectory
     if fw != "ui":
         assert len(traj) == r.steps + 1
@@ -203,13 +207,20 @@ def walled_map():
 def test_unreachable_goal_ends_the_run(fw):
     team = Team((0, 0), [((0, 0), (7, 7)), ((0, 9), (9, 0))])
     sc = scenario(team=team, occ=walled_map())
-    r = run_simulation(sc, fw, BUDGET)
+    tr = Recorder()
+    r = run_simulation(sc, fw, BUDGET, transport=tr)
     walled, free = r.seekers
     assert not walled.reached and free.reached
     assert not r.all_reached
     assert r.steps < sc.max_steps  # ended once the walled seeker was stuck, not at the limit
     assert r.to_json()["all_reached"] is False
     assert r.to_json()["seekers"][0]["goal"] == [8, 8]  # 1-indexed in result.json
+    if fw != "ui":
+        # a seeker that gave up left R_a: no more requests from it, no more messages to it
+        last_req = max(q.step for q in tr.requests if q.seeker == walled.id)
+        assert last_req < r.steps - 1
+        assert all(m.step <= last_req for m in tr.sent if m.seeker == walled.id)
+        assert any(q.step > last_req for q in tr.requests if q.seeker == free.id)
 
 
 def test_step_limit_ends_the_run():
