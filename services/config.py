@@ -178,9 +178,11 @@ def load_config(path: str | Path, map_override: str | Path | None = None) -> Sce
         params = Params.from_mapping(data.get("params"))
         if occ.max() > params.phi_max:
             raise ConfigError(f"params.phi_max: map {map_path} has occupancy {int(occ.max())} > phi_max {params.phi_max}")
-        if max(params.n_h, params.n_s) > max(occ.shape):
-            raise ConfigError(f"params.n_h: a {params.n_h}-cell window is larger than the "
-                              f"{occ.shape[1]}x{occ.shape[0]} map")
+        for name in ("n_h", "n_s"):
+            n = getattr(params, name)
+            if n > max(occ.shape):
+                raise ConfigError(f"params.{name}: a {n}-cell window is larger than the "
+                                  f"{occ.shape[1]}x{occ.shape[0]} map")
         sim_data = data.get("sim") or {}
         if not isinstance(sim_data, dict):
             raise ConfigError("sim: must be a mapping")

@@ -1,6 +1,7 @@
 """Where to fly: the supporter's default path and utility-based exploration (Section III-C)."""
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -160,6 +161,21 @@ class ExplorationState:
         """For the index-0 frameworks: the supporter never leaves its default path."""
         if self.cycle_pos is None:
             self._join_default(p_h)
+
+    def upcoming(self, p_h: Cell, n: int) -> list[Cell]:
+        """The next ``n`` cells the supporter would fly from ``p_h`` if nothing changed.
+
+        A prediction (the state is not touched): the supporter service loads it
+        into the UAV's mission so the vehicle flies on by itself.
+        """
+        ghost = copy.copy(self)
+        ghost.queue = list(self.queue)
+        out = []
+        cur = p_h
+        for _ in range(n):
+            cur = ghost.next_cell(cur)
+            out.append(cur)
+        return out
 
     def next_cell(self, p_h: Cell) -> Cell:
         """Pop the next cell to fly to (stays put only on a one-cell map)."""

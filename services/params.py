@@ -63,8 +63,10 @@ class Params:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 raise bad(name, "must be a finite number")
-        if not 0 <= self.phi_min < self.phi_max <= 255:
-            raise bad("phi_max", "need 0 <= phi_min < phi_max <= 255")
+        if not 0 <= self.phi_min <= 255:
+            raise bad("phi_min", "must lie in [0, 255]")
+        if not self.phi_min < self.phi_max <= 255:
+            raise bad("phi_max", "need phi_min < phi_max <= 255")
         if not self.phi_min <= self.phi_obs <= self.phi_max:
             raise bad("phi_obs", "must lie in [phi_min, phi_max]")
         if not self.phi_min <= self.phi_u <= self.phi_obs:
@@ -94,7 +96,11 @@ class Params:
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any] | None, where: str = "params") -> "Params":
-        data = dict(data or {})
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: must be a mapping of parameter names to values (got {type(data).__name__})")
+        data = dict(data)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

@@ -164,7 +164,9 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
         if supporter is not None:
             supporter.observe(world.sense(SUPPORTER_ID, step, supporter.pos, p.n_h).cells())
         for s in seekers:
-            if s.active:
+            # Arrived seekers sense too: with n_s = 1 the goal cell (and its
+            # cost, eq. 3) becomes known only once the seeker stands on it.
+            if not s.failed:
                 s.observe(world.sense(s.sid, step, s.pos, p.n_s).cells())
         # 2. arrive (or give up)
         for s in seekers:

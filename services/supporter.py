@@ -90,11 +90,11 @@ class Supporter:
         report = StepReport(step)
         self._decide_motion(requests, active, report)
         out: list[MapCells] = []
-        if self.policy != "none" and step % self.params.T == 0:
-            if self.policy == "fi":
-                out = self._send_fi(step, active)
-            else:
-                out = self._send_milp(step, requests, active, report)
+        if self.policy == "fi":
+            # FI is unbudgeted and informs "at every time step" (Section IV): the period T does not apply.
+            out = self._send_fi(step, active)
+        elif self.policy == "milp" and step % self.params.T == 0:
+            out = self._send_milp(step, requests, active, report)
         if self.policy != "none":
             # Exactly one message per active seeker and step, possibly empty: a
             # seeker in lockstep knows the supporter is done with it this step.

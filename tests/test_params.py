@@ -70,9 +70,6 @@ def test_bad_phi_min_names_phi_min():
         Params.from_mapping({"phi_min": -1})
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "BUG (message): services/params.py validate reports a bad phi_min as 'params.phi_max: ...' "
-    "with phi_max's value as 'got'"))
 def test_bad_phi_min_message_leads_with_phi_min():
     with pytest.raises(ConfigError) as exc:
         Params.from_mapping({"phi_min": -1})
@@ -189,9 +186,6 @@ def test_file_level_errors(tmp_path):
         load_config(write_config(tmp_path, "- 1\n- 2\n"))
 
 
-@pytest.mark.xfail(strict=True, raises=(TypeError, ValueError), reason=(
-    "BUG: services/params.py from_mapping calls dict(data) unchecked, so 'params: [1, 2]' or "
-    "'params: 5' in a config escapes as TypeError/ValueError (a traceback in the CLI), not ConfigError"))
 @pytest.mark.parametrize("value", [[1, 2], 5, "abc"])
 def test_params_not_a_mapping(tmp_path, value):
     write_map(tmp_path)
@@ -200,9 +194,6 @@ def test_params_not_a_mapping(tmp_path, value):
         load_config(cfg)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "BUG (message): services/config.py load_config checks max(n_h, n_s) against the map but "
-    "always names params.n_h and prints n_h's value"))
 def test_seeker_window_too_large_names_n_s(tmp_path):
     write_map(tmp_path)
     data = base_config()

@@ -63,10 +63,6 @@ def test_fi_sends_current_observation_to_every_active_seeker_every_step():
     assert len(msgs) == 1 and len(msgs[0].cells) == 6
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "BUG: services/supporter.py Supporter.step gates FI on step % T == 0 and sends only the "
-    "current observation, so with T > 1 the observations of the other steps are never sent; "
-    "the paper's FI sends all observations at every time step"))
 def test_fi_ignores_the_period_t():
     occ = np.zeros((9, 9), dtype=np.int16)
     sup = Supporter((9, 9), (1, 1), Params(n_h=3, T=2), [1], "default", "fi")
