@@ -1,0 +1,371 @@
+"""The launch plan: which processes one multi-process run needs, and their command lines.
+
+One run (docs/hil.md) is a clock + recorder, a supporter service and its UAV
+SITL (none for UI), and for every seeker k a seeker service and its UGV SITL.
+:func:`plan` builds their command lines for two topologies that differ ONLY in
+endpoints:
+
+* ``local`` (``flysend launch``): every bus process is a Zenoh peer with
+  gossip on (multicast scouting is always off), the clock listens on
+  ``tcp/127.0.0.1:<free port>`` and the others connect to it; each service
+  reaches its vehicle on a free loopback UDP port.
+* ``compose`` (``docker-compose.yml``): every bus process is a client of the
+  ``zenoh`` router service (``tcp/zenoh:7447``); each vehicle runs in its own
+  container and is reached by its service name on a fixed well-known port.
+
+Structurally: :func:`_build` makes every spec from the scenario and an
+:class:`Endpoints` object, the only thing the two topologies choose.
+
+``python -m services.launch_plan --compose > docker-compose.yml`` writes the
+committed compose file from this plan (``tests/test_compose.py`` checks they
+have not drifted apart).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+from collections.abc import Mapping, Sequence
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from protocol.signing import ENV_VAR as SIGNING_ENV_VAR
+from protocol.zenoh_config import DEFAULT_ROUTER_PORT, free_tcp_port, tcp_endpoint
+
+TOPOLOGIES = ("local", "compose")
+DEFAULT_RUN_ID = "run"
+"""The in-process ``flysend run`` uses the same run id, so result.json files compare equal."""
+
+READY = r"\bready\b"
+"""A process with dependants prints a stdout line matching this once it can be used."""
+
+PASSTHROUGH_ENV = (SIGNING_ENV_VAR,)
+"""Variables a process inherits from the launcher when set; their values never enter a spec."""
+
+BASE_ENV = {"PYTHONUNBUFFERED": "1"}
+"""Line-by-line output through pipes: the supervisor prefixes lines and waits for readiness lines."""
+
+COMPOSE_ROUTER_SERVICE = "zenoh"
+COMPOSE_ROUTER_IMAGE = "eclipse/zenoh:1.10.2"
+"""Keep the router's version equal to the eclipse-zenoh Python package's."""
+COMPOSE_IMAGE = "flysend:0.1.0"
+COMPOSE_APP_DIR = "/app"
+COMPOSE_VEHICLE_PORT_BASE = 14540
+"""Vehicle instance i (UAV 0, UGV k = k) listens on 14540 + i, as PX4 SITL numbers its offboard ports."""
+COMPOSE_DEFAULTS = {"config": "configs/terrain32.yaml", "framework": "milp1", "budget_cells": 27,
+                    "out": "out/compose", "run_id": DEFAULT_RUN_ID}
+"""The scenario docker-compose.yml runs."""
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One process of a run.
+
+    ``argv`` starts with ``flysend``; ``env`` holds the variables set explicitly
+    (on top of the launcher's environment); ``passthrough`` names variables
+    inherited from the launcher's environment when set (never written anywhere);
+    ``ready`` is a regex the process prints on stdout when its dependants may
+    start; ``depends_on`` names the processes that must be up first.
+    """
+
+    name: str
+    argv: list[str]
+    env: dict[str, str] = field(default_factory=dict)
+    ready: str | None = None
+    depends_on: tuple[str, ...] = ()
+    passthrough: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """Everything the two topologies choose differently: Zenoh and vehicle-link endpoints."""
+
+    bus_server: tuple[str, ...]
+    """Zenoh arguments of the clock."""
+    bus_member: tuple[str, ...]
+    """Zenoh arguments of every other bus process."""
+    vehicles: Mapping[str, tuple[str, int]]
+    """Vehicle process name -> (host, UDP port) of its link."""
+
+    def bus_args(self, name: str) -> list[str]:
+        return list(self.bus_server if name == "clock" else self.bus_member)
+
+    def service_link(self, vehicle: str) -> list[str]:
+        host, port = self.vehicles[vehicle]
+        return ["--vehicle", f"udpout:{host}:{port}"]
+
+    def vehicle_link(self, vehicle: str) -> list[str]:
+        host, port = self.vehicles[vehicle]
+        return ["--link", f"udpin:{host}:{port}"]
+
+
+def vehicle_names(n_seekers: int, framework: str) -> list[str]:
+    """The vehicle processes: ``uav`` (not for UI) and ``ugv1..r``."""
+    return (["uav"] if framework != "ui" else []) + [f"ugv{k}" for k in range(1, n_seekers + 1)]
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    # Hold every socket until all are bound so that the n ports are distinct.
+    with ExitStack() as stack:
+        ports = []
+        for _ in range(n):
+            s = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+        return ports
+
+
+def local_endpoints(vehicles: Sequence[str], *, bus_port: int | None = None,
+                    udp_ports: Sequence[int] | None = None) -> Endpoints:
+    """Loopback peers with gossip, the clock listening; free ports unless given."""
+    port = free_tcp_port() if bus_port is None else bus_port
+    udp = list(udp_ports) if udp_ports is not None else _free_udp_ports(len(vehicles))
+    if len(udp) != len(vehicles):
+        raise ValueError(f"{len(vehicles)} vehicles need {len(vehicles)} UDP ports, got {len(udp)}")
+    ep = tcp_endpoint(port)
+    return Endpoints(
+        bus_server=("--zenoh-mode", "peer", "--zenoh-listen", ep, "--zenoh-gossip"),
+        bus_member=("--zenoh-mode", "peer", "--zenoh-connect", ep, "--zenoh-gossip"),
+        vehicles={v: ("127.0.0.1", p) for v, p in zip(vehicles, udp)},
+    )
+
+
+def compose_endpoints(vehicles: Sequence[str]) -> Endpoints:
+    """Clients of the ``zenoh`` router service; vehicles by service name on well-known ports."""
+    client = ("--zenoh-mode", "client", "--zenoh-connect", f"tcp/{COMPOSE_ROUTER_SERVICE}:{DEFAULT_ROUTER_PORT}")
+    return Endpoints(
+        bus_server=client,
+        bus_member=client,
+        vehicles={v: (v, COMPOSE_VEHICLE_PORT_BASE + (0 if v == "uav" else int(v[3:]))) for v in vehicles},
+    )
+
+
+def scenario_argv(args: argparse.Namespace, *, framework: bool = True) -> list[str]:
+    """The ``add_scenario_args`` flags of ``args``, as given (each process resolves them itself)."""
+    out = ["--config", str(args.config)]
+    if framework:
+        out += ["--framework", args.framework]
+    for flag, attr in (("--budget-cells", "budget_cells"), ("--budget-bits", "budget_bits"),
+                       ("--trial", "trial"), ("--seed", "seed"), ("--map", "map")):
+        value = getattr(args, attr, None)
+        if value is not None:
+            out += [flag, str(value)]
+    return out
+
+
+def count_seekers(args: argparse.Namespace) -> int:
+    """r, the team size of the scenario (a --trial team has as many seekers as the config's)."""
+    from services.config import load_config
+
+    return len(load_config(args.config, getattr(args, "map", None)).team.seekers)
+
+
+def _build(args: argparse.Namespace, n_seekers: int, ep: Endpoints) -> list[ProcessSpec]:
+    run_id = getattr(args, "run_id", None) or DEFAULT_RUN_ID
+    scen = scenario_argv(args)
+    scen_vehicle = scenario_argv(args, framework=False)
+    common = ["--run-id", run_id]
+
+    def spec(name: str, argv: list[str], *, ready: str | None = None, depends_on=()) -> ProcessSpec:
+        return ProcessSpec(name, ["flysend", *argv], dict(BASE_ENV), ready, tuple(depends_on), PASSTHROUGH_ENV)
+
+    specs = [spec("clock", ["service", "clock", *scen, *common, "--out", str(args.out), *ep.bus_args("clock")],
+                  ready=READY)]
+    vehicles = vehicle_names(n_seekers, args.framework)
+    for v in vehicles:
+        kind = ["sitl", "uav"] if v == "uav" else ["sitl", "ugv", "--seeker", v[3:]]
+        specs.append(spec(v, [*kind, *scen_vehicle, *ep.vehicle_link(v), "--lockstep"], ready=READY))
+    if "uav" in vehicles:
+        specs.append(spec("supporter", ["service", "supporter", *scen, *common, *ep.service_link("uav"),
+                                        *ep.bus_args("supporter")], depends_on=("clock", "uav")))
+    for k in range(1, n_seekers + 1):
+        specs.append(spec(f"seeker{k}", ["service", "seeker", "--seeker", str(k), *scen, *common,
+                                         *ep.service_link(f"ugv{k}"), *ep.bus_args(f"seeker{k}")],
+                          depends_on=("clock", f"ugv{k}")))
+    return specs
+
+
+def plan(args: argparse.Namespace, *, topology: str = "local", n_seekers: int | None = None,
+         endpoints: Endpoints | None = None) -> list[ProcessSpec]:
+    """The processes of one run, in start order (dependencies first).
+
+    ``args`` is an ``add_scenario_args`` namespace plus ``out`` (the run's output
+    directory) and optionally ``run_id``. ``n_seekers`` defaults to the config's
+    team size; ``endpoints`` (tests) replaces the topology's endpoints.
+    """
+    if topology not in TOPOLOGIES:
+        raise ValueError(f"topology {topology!r}: expected one of {', '.join(TOPOLOGIES)}")
+    r = count_seekers(args) if n_seekers is None else n_seekers
+    if endpoints is None:
+        vehicles = vehicle_names(r, args.framework)
+        endpoints = local_endpoints(vehicles) if topology == "local" else compose_endpoints(vehicles)
+    return _build(args, r, endpoints)
+
+
+def child_env(spec: ProcessSpec, environ: Mapping[str, str] = os.environ) -> dict[str, str]:
+    """The environment a local child gets: the launcher's, then ``spec.env`` on top."""
+    env = dict(environ)
+    env.update(spec.env)
+    return env
+
+
+# ---------------------------------------------------------------- compose
+
+COMPOSE_HEADER = """\
+# GENERATED by `python -m services.launch_plan --compose > docker-compose.yml`: do not edit.
+# tests/test_compose.py fails when this file and services/launch_plan.py drift apart.
+#
+# The default scenario ({config}, {framework}, B = {budget} cells) across containers: one
+# service per agent process and one Zenoh router; every bus process is a client of the router.
+#   docker compose up --build --abort-on-container-failure
+# The run is over when `clock` has exited (result.json and wire.mcap in ./{out}/);
+# then `docker compose down` stops the router. FLYSEND_SIGNING_KEY is passed through from
+# your shell when set (MAVLink 2 signing); it is never written to this file.
+"""
+
+
+def compose_document(specs: Sequence[ProcessSpec]) -> dict:
+    """The docker-compose document (a plain dict) for a compose-topology plan."""
+    router_cfg = "/etc/zenoh/router.json5"
+    services: dict[str, dict] = {
+        COMPOSE_ROUTER_SERVICE: {
+            "image": COMPOSE_ROUTER_IMAGE,
+            "command": ["-c", router_cfg],
+            "volumes": [f"./docker/zenoh-router.json5:{router_cfg}:ro"],
+            "expose": [f"{DEFAULT_ROUTER_PORT}/tcp"],
+            "init": True,
+        }
+    }
+    for s in specs:
+        on_bus = any(a.startswith("--zenoh-") for a in s.argv)
+        deps = ([COMPOSE_ROUTER_SERVICE] if on_bus else []) + list(s.depends_on)
+        svc: dict = {
+            "image": COMPOSE_IMAGE,
+            "build": {"context": ".", "dockerfile": "docker/Dockerfile"},
+            "command": list(s.argv),
+            "working_dir": COMPOSE_APP_DIR,
+            "environment": [f"{k}={v}" for k, v in s.env.items()] + list(s.passthrough),
+            "volumes": [f"./configs:{COMPOSE_APP_DIR}/configs:ro", f"./out:{COMPOSE_APP_DIR}/out"],
+            "init": True,
+            "restart": "no",
+        }
+        if deps:
+            svc["depends_on"] = deps
+        services[s.name] = svc
+    return {"name": "flysend", "services": services}
+
+
+def compose_args() -> argparse.Namespace:
+    """The scenario namespace docker-compose.yml is generated from (:data:`COMPOSE_DEFAULTS`)."""
+    ns = argparse.Namespace(config=None, framework=None, budget_cells=None, budget_bits=None,
+                            trial=None, seed=None, map=None, out=None, run_id=None)
+    for k, v in COMPOSE_DEFAULTS.items():
+        setattr(ns, k, v)
+    return ns
+
+
+def render_compose(args: argparse.Namespace | None = None) -> str:
+    """docker-compose.yml text for ``args`` (default: :func:`compose_args`)."""
+    import yaml
+
+    args = compose_args() if args is None else args
+    specs = plan(args, topology="compose")
+    header = COMPOSE_HEADER.format(config=args.config, framework=args.framework,
+                                   budget=args.budget_cells, out=args.out)
+    body = yaml.safe_dump(compose_document(specs), sort_keys=False, default_flow_style=None, width=10_000)
+    return header + body
+
+
+# ---------------------------------------------------------------- command line
+
+def format_plan(specs: Sequence[ProcessSpec]) -> str:
+    """One shell-quoted line per process (``name: env argv``); pass-through values are never shown."""
+    import shlex
+
+    lines = []
+    for s in specs:
+        env = " ".join(f"{k}={shlex.quote(v)}" for k, v in s.env.items())
+        lines.append(f"{s.name}: {env} {shlex.join(s.argv)}".replace("  ", " "))
+    return "\n".join(lines)
+
+
+def add_launch_args(p: argparse.ArgumentParser) -> None:
+    from services.cmd_run import add_scenario_args
+
+    add_scenario_args(p)
+    p.add_argument("--out", required=True, help="output directory (result.json, wire.mcap, logs/)")
+    p.add_argument("--run-id", default=DEFAULT_RUN_ID,
+                   help="bus key prefix flysend/<run-id>/ (default: %(default)s)")
+
+
+def _local_argv(argv: list[str]) -> list[str]:
+    # The same interpreter as the launcher, whatever is on PATH.
+    return [sys.executable, "-m", "services.cli", *argv[1:]] if argv[:1] == ["flysend"] else list(argv)
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from protocol.keys import check_run_id
+    from protocol.errors import UserError
+    from services.config import FRAMEWORK_LABELS
+    from services.supervisor import Supervisor
+
+    try:
+        check_run_id(args.run_id)
+    except ValueError as exc:
+        raise UserError(f"--run-id: {exc}") from None
+    specs = [replace(s, argv=_local_argv(s.argv)) for s in plan(args, topology="local")]
+    out = Path(args.out)
+    with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s) as sup:
+        rc = sup.wait()
+    result = out / "result.json"
+    if rc == 0 and result.exists():
+        from services.tables import table1
+
+        data = json.loads(result.read_text())
+        seekers = [SimpleNamespace(cost=s["cost"], reached=s["reached"]) for s in data["seekers"]]
+        row = SimpleNamespace(seekers=seekers, total_cost=data["total_cost"], cells_sent=data["cells_sent"])
+        print(table1([(FRAMEWORK_LABELS.get(args.framework, args.framework), row)]))
+        print(f"result: {result}  wire log: {out / 'wire.mcap'}  logs: {out / 'logs'}")
+        return 0 if data.get("all_reached", False) else 1
+    return rc
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    specs = plan(args, topology=args.topology)
+    print(format_plan(specs))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("launch", help="run one scenario as separate processes over Zenoh and MAVLink (docs/hil.md)")
+    add_launch_args(p)
+    p.add_argument("--watchdog-s", type=float, default=None, metavar="S",
+                   help="abort the run after S seconds of wall time (default: no limit)")
+    p.add_argument("--grace-s", type=float, default=5.0, metavar="S",
+                   help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
+    p.set_defaults(func=cmd_launch)
+
+    d = sub.add_parser("plan", help=argparse.SUPPRESS,
+                       description="debug: print the command lines `flysend launch` would start")
+    add_launch_args(d)
+    d.add_argument("--topology", choices=TOPOLOGIES, default="local")
+    d.set_defaults(func=cmd_plan)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.launch_plan",
+                                 description="print docker-compose.yml generated from the launch plan")
+    ap.add_argument("--compose", action="store_true", required=True, help="print docker-compose.yml")
+    ap.parse_args(argv)
+    sys.stdout.write(render_compose())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

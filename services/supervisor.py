@@ -1,0 +1,348 @@
+"""The process supervisor behind ``flysend launch``: one object whose life is the run.
+
+::
+
+    with Supervisor(specs, out_dir, main="clock") as sup:   # starts every process
+        rc = sup.wait()                                    # main exits -> stop the rest
+
+Start: the specs in order, each in its own process group; a spec with a
+``ready`` regex must print a matching stdout line before the next one starts.
+Output: every stdout/stderr line of a child goes to our stdout as
+``[name] line`` and, unchanged, to ``out_dir/logs/<name>.log``.
+End: when the main process exits, the others get SIGTERM to their process
+group, then SIGKILL after ``grace_s``. A child that exits non-zero on its own
+(before we stop it) fails the run at once; each failure is one line on stderr.
+SIGINT/SIGTERM of the launcher stops every child and gives 130/143; the
+wall-clock watchdog gives 124.
+
+No orphans: children get ``PR_SET_PDEATHSIG(SIGKILL)``, so even a SIGKILLed
+launcher takes them along (the kernel ties this to the *thread* that forked
+them: create and wait on a Supervisor from one thread that outlives the run,
+normally the main thread). Grandchildren are reached through the process
+group when we stop a child; a SIGKILLed launcher cannot reach them, so a
+child that forks must set its own death signal.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import IO
+
+from services.launch_plan import ProcessSpec, child_env
+
+EXIT_WATCHDOG = 124
+EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+DEFAULT_READY_TIMEOUT_S = 60.0
+
+_PR_SET_PDEATHSIG = 1
+try:  # resolved before any fork: the child only calls it
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
+    _prctl = None
+
+
+def _child_setup(parent_pid: int):
+    def setup() -> None:  # runs in the child between fork and exec
+        if _prctl is not None:
+            _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        if os.getppid() != parent_pid:  # the launcher died before prctl: nothing would kill us
+            os._exit(1)
+
+    return setup
+
+
+def describe_status(rc: int) -> str:
+    """``exited with status 3`` / ``killed by SIGSEGV``."""
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exited with status {rc}"
+
+
+class _Child:
+    def __init__(self, spec: ProcessSpec, proc: subprocess.Popen, log: IO[bytes]) -> None:
+        self.spec = spec
+        self.proc = proc
+        self.log = log
+        self.ready = threading.Event()
+        self.readers: list[threading.Thread] = []
+        self.stopping = False  # we sent it a signal: its exit status is ours, not its failure
+        self.killed = False  # it needed SIGKILL
+        self.reported = False  # its failure is already in Supervisor.failures
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+
+class Supervisor:
+    """Start, stream, watch and stop the processes of one run (see the module docstring)."""
+
+    def __init__(self, specs: Sequence[ProcessSpec], out_dir: str | os.PathLike, *, main: str = "clock",
+                 grace_s: float = 5, watchdog_s: float | None = None,
+                 ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S, stdout: IO[str] | None = None,
+                 stderr: IO[str] | None = None, environ: Mapping[str, str] | None = None,
+                 handle_signals: bool = True) -> None:
+        names = [s.name for s in specs]
+        if len(set(names)) != len(names):
+            raise ValueError(f"process names must be unique: {names}")
+        if main not in names:
+            raise ValueError(f"main process {main!r} is not among {names}")
+        self.specs = list(specs)
+        self.out_dir = Path(out_dir)
+        self.main = main
+        self.grace_s = float(grace_s)
+        self.watchdog_s = watchdog_s
+        self.ready_timeout_s = ready_timeout_s
+        self._out = stdout if stdout is not None else sys.stdout
+        self._err = stderr if stderr is not None else sys.stderr
+        self._environ = os.environ if environ is None else environ
+        self._handle_signals = handle_signals
+        self._children: dict[str, _Child] = {}
+        self._events: queue.Queue[str] = queue.Queue()  # names of children that exited
+        self._lock = threading.Lock()
+        self._signal: int | None = None
+        self._old_handlers: dict[int, object] = {}
+        self._deadline: float | None = None
+        self._abort: tuple[int, str] | None = None  # (exit code, reason) ending the run early
+        self.failures: list[str] = []
+        self.returncode: int | None = None
+        self.exit_codes: dict[str, int] = {}
+
+    # ------------------------------------------------------------ life cycle
+
+    def __enter__(self) -> Supervisor:
+        self._install_signals()
+        if self.watchdog_s is not None:
+            self._deadline = time.monotonic() + float(self.watchdog_s)
+        (self.out_dir / "logs").mkdir(parents=True, exist_ok=True)
+        try:
+            self._start_all()
+        except BaseException:
+            self._stop_all()
+            self._restore_signals()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.returncode is None:
+            self._stop_all()
+            self._finish()
+        self._restore_signals()
+
+    def wait(self) -> int:
+        """Wait until the main process exits (or the run aborts), stop the rest, return the exit code."""
+        if self.returncode is not None:
+            return self.returncode
+        while self._abort is None:
+            main = self._children[self.main]
+            if main.proc.poll() is not None:
+                break
+            name = self._next_event(0.1)
+            if name is not None and name != self.main:
+                self._child_exited(self._children[name])
+        self._stop_all()
+        return self._finish()
+
+    # ------------------------------------------------------------ starting
+
+    def _start_all(self) -> None:
+        for spec in self.specs:
+            if self._abort is not None:
+                return
+            try:
+                child = self._spawn(spec)
+            except OSError as exc:
+                self._fail(f"{spec.name}: could not start {spec.argv[0]}: {exc.strerror or exc}", 1)
+                return
+            if spec.ready is not None:
+                self._await_ready(child)
+
+    def _spawn(self, spec: ProcessSpec) -> _Child:
+        log = open(self.out_dir / "logs" / f"{spec.name}.log", "wb")
+        try:
+            proc = subprocess.Popen(
+                spec.argv, env=child_env(spec, self._environ), stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, process_group=0,
+                preexec_fn=_child_setup(os.getpid()),
+            )
+        except BaseException:
+            log.close()
+            raise
+        child = _Child(spec, proc, log)
+        self._children[spec.name] = child
+        pattern = re.compile(spec.ready) if spec.ready else None
+        for stream, pat in ((proc.stdout, pattern), (proc.stderr, None)):
+            t = threading.Thread(target=self._pump, args=(child, stream, pat), daemon=True,
+                                 name=f"pump-{spec.name}")
+            t.start()
+            child.readers.append(t)
+        threading.Thread(target=self._reap, args=(child,), daemon=True, name=f"wait-{spec.name}").start()
+        return child
+
+    def _await_ready(self, child: _Child) -> None:
+        limit = time.monotonic() + self.ready_timeout_s
+        while not child.ready.is_set():
+            if self._check_abort():
+                return
+            if child.proc.poll() is not None:
+                child.ready.wait(0.5)  # its last lines may still be in the pipe
+                if not child.ready.is_set():
+                    child.reported = True
+                    self._fail(f"{child.name}: {describe_status(child.proc.returncode)} before it was ready", 1)
+                    return
+            if time.monotonic() > limit:
+                self._fail(f"{child.name}: not ready after {self.ready_timeout_s:g} s "
+                           f"(no stdout line matching {child.spec.ready!r})", 1)
+                return
+            child.ready.wait(0.05)
+
+    # ------------------------------------------------------------ I/O threads
+
+    def _pump(self, child: _Child, stream: IO[bytes], ready: re.Pattern | None) -> None:
+        prefix = f"[{child.name}] "
+        for raw in iter(stream.readline, b""):
+            text = raw.decode("utf-8", "replace").rstrip("\r\n")
+            with self._lock:
+                try:
+                    child.log.write(raw)
+                    child.log.flush()
+                except ValueError:  # closed after the run: keep draining the pipe
+                    pass
+                try:
+                    self._out.write(prefix + text + "\n")
+                    self._out.flush()
+                except (OSError, ValueError):
+                    pass
+            if ready is not None and not child.ready.is_set() and ready.search(text):
+                child.ready.set()
+        stream.close()
+
+    def _reap(self, child: _Child) -> None:
+        child.proc.wait()
+        self._events.put(child.name)
+
+    # ------------------------------------------------------------ watching
+
+    def _next_event(self, timeout: float) -> str | None:
+        if self._check_abort():
+            return None
+        try:
+            return self._events.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def _check_abort(self) -> bool:
+        while True:  # exits queued while we were busy elsewhere (starting, waiting for readiness)
+            try:
+                name = self._events.get_nowait()
+            except queue.Empty:
+                break
+            if name != self.main:
+                self._child_exited(self._children[name])
+        if self._abort is None and self._signal is not None:
+            name = signal.Signals(self._signal).name
+            self._abort = (EXIT_SIGNAL.get(self._signal, 128 + self._signal), f"launcher got {name}: stopping")
+        if self._abort is None and self._deadline is not None and time.monotonic() > self._deadline:
+            self._abort = (EXIT_WATCHDOG, f"watchdog: the run took longer than {self.watchdog_s:g} s; stopping")
+        return self._abort is not None
+
+    def _child_exited(self, child: _Child) -> None:
+        rc = child.proc.returncode
+        if rc != 0 and not child.stopping and self._abort is None:
+            self._abort = (1, f"{child.name}: {describe_status(rc)}")
+
+    def _fail(self, reason: str, code: int) -> None:
+        self.failures.append(reason)
+        if self._abort is None:
+            self._abort = (code, reason)
+
+    # ------------------------------------------------------------ stopping
+
+    def _signal_group(self, child: _Child, sig: int) -> None:
+        try:
+            os.killpg(child.proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def _stop_all(self) -> None:
+        # Ignore further signals while stopping: a second Ctrl-C must not leave children behind.
+        children = list(self._children.values())
+        for child in reversed(children):
+            if child.proc.poll() is None:
+                child.stopping = True
+                self._signal_group(child, signal.SIGTERM)
+        limit = time.monotonic() + self.grace_s
+        for child in children:
+            try:
+                child.proc.wait(timeout=max(0.0, limit - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                child.killed = True
+                self._signal_group(child, signal.SIGKILL)
+                child.proc.wait()
+        for child in children:
+            self._signal_group(child, signal.SIGKILL)  # sweep what is left of each group
+            for t in child.readers:
+                t.join(timeout=2.0)
+            with self._lock:
+                child.log.close()
+
+    def _finish(self) -> int:
+        for child in self._children.values():
+            rc = child.proc.returncode
+            self.exit_codes[child.name] = rc
+            if child.killed:
+                self.failures.append(f"{child.name}: did not stop within {self.grace_s:g} s of SIGTERM; killed")
+            elif rc != 0 and not child.stopping and not child.reported:
+                self.failures.append(f"{child.name}: {describe_status(rc)}")
+        main = self._children.get(self.main)
+        if self._abort is not None and self._abort[0] in (EXIT_WATCHDOG, *EXIT_SIGNAL.values()):
+            code = self._abort[0]
+            self.failures.insert(0, self._abort[1])
+        elif self.failures:
+            own = main is not None and not main.stopping and main.proc.returncode not in (None, 0)
+            code = main.proc.returncode if own and main.proc.returncode > 0 else 1
+        else:
+            code = 0
+        for line in dict.fromkeys(self.failures):  # each reason once, in order
+            self._err.write(f"flysend launch: {line}\n")
+        try:
+            self._err.flush()
+        except (OSError, ValueError):
+            pass
+        self.returncode = code
+        return code
+
+    # ------------------------------------------------------------ signals
+
+    def _on_signal(self, signum, frame) -> None:
+        if self._signal is None:
+            self._signal = signum
+
+    def _install_signals(self) -> None:
+        if not self._handle_signals or threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+
+    def _restore_signals(self) -> None:
+        for sig, old in self._old_handlers.items():
+            signal.signal(sig, old)
+        self._old_handlers.clear()
+
+
+def run(specs: Sequence[ProcessSpec], out_dir: str | os.PathLike, **kw) -> int:
+    """Supervise ``specs`` to the end; the exit code."""
+    with Supervisor(specs, out_dir, **kw) as sup:
+        return sup.wait()
