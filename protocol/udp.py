@@ -1,0 +1,119 @@
+"""A UDP MAVLink endpoint named by a mavutil-style URL.
+
+``udpin:HOST:PORT`` binds HOST:PORT and answers every peer that has sent to it
+(port 0 binds a free port: read :attr:`UdpEndpoint.url` for the real one);
+``udpout:HOST:PORT`` sends to HOST:PORT from a free local port and hears the
+answers. One datagram carries one or more whole MAVLink frames. Hosts are
+loopback only unless ``allow_any_interface`` is given.
+"""
+from __future__ import annotations
+
+import ipaddress
+import select
+import socket
+from dataclasses import dataclass
+
+from protocol.errors import UserError
+
+MAX_DATAGRAM = 65535
+
+
+@dataclass(frozen=True)
+class UdpUrl:
+    mode: str  # "udpin" or "udpout"
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.mode}:{self.host}:{self.port}"
+
+
+def parse_udp_url(url: str, *, allow_any_interface: bool = False) -> UdpUrl:
+    """``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` -> :class:`UdpUrl`; UserError naming the URL."""
+    parts = str(url).split(":")
+    if len(parts) != 3 or parts[0] not in ("udpin", "udpout"):
+        raise UserError(f"link {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    mode, host, port_s = parts
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise UserError(f"link {url!r}: port {port_s!r} is not a number") from None
+    if not 0 <= port <= 65535 or (mode == "udpout" and port == 0):
+        raise UserError(f"link {url!r}: port {port} is out of range")
+    try:
+        addr = ipaddress.ip_address(host if host != "localhost" else "127.0.0.1")
+    except ValueError:
+        raise UserError(f"link {url!r}: host {host!r} is not an IP address") from None
+    if addr.version != 4:
+        raise UserError(f"link {url!r}: only IPv4 addresses are supported")
+    if not addr.is_loopback and not allow_any_interface:
+        raise UserError(f"link {url!r}: {host} is not a loopback address "
+                        "(pass --allow-any-interface to use other interfaces)")
+    if mode == "udpout" and addr.is_unspecified:
+        raise UserError(f"link {url!r}: cannot send to {host}")
+    return UdpUrl(mode, str(addr), port)
+
+
+class UdpEndpoint:
+    """One UDP socket speaking to the peer(s) of one link URL."""
+
+    def __init__(self, url: str | UdpUrl, *, allow_any_interface: bool = False) -> None:
+        self.spec = url if isinstance(url, UdpUrl) else parse_udp_url(url, allow_any_interface=allow_any_interface)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.peers: list[tuple[str, int]] = []
+        try:
+            if self.spec.mode == "udpin":
+                self.sock.bind((self.spec.host, self.spec.port))
+            else:
+                self.sock.bind(("127.0.0.1" if ipaddress.ip_address(self.spec.host).is_loopback else "0.0.0.0", 0))
+                self.peers.append((self.spec.host, self.spec.port))
+        except OSError as exc:
+            self.sock.close()
+            raise UserError(f"link {self.spec}: cannot bind: {exc.strerror or exc}") from None
+        self.sock.setblocking(False)
+
+    @property
+    def url(self) -> str:
+        """The URL with the real bound port (udpin) or the destination (udpout)."""
+        if self.spec.mode == "udpin":
+            return f"udpin:{self.spec.host}:{self.sock.getsockname()[1]}"
+        return str(self.spec)
+
+    @property
+    def local_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram to every known peer (udpin: those heard from so far)."""
+        for peer in self.peers:
+            try:
+                self.sock.sendto(data, peer)
+            except (BlockingIOError, ConnectionRefusedError, OSError):
+                pass  # UDP: a peer that is gone or a full buffer loses the datagram
+
+    def send_to(self, data: bytes, peer: tuple[str, int]) -> None:
+        try:
+            self.sock.sendto(data, peer)
+        except (BlockingIOError, ConnectionRefusedError, OSError):
+            pass
+
+    def recv(self) -> tuple[bytes, tuple[str, int]] | None:
+        """One pending datagram and its sender, or None (non-blocking)."""
+        try:
+            data, addr = self.sock.recvfrom(MAX_DATAGRAM)
+        except (BlockingIOError, ConnectionRefusedError, InterruptedError):
+            return None
+        if self.spec.mode == "udpin" and addr not in self.peers:
+            self.peers.append(addr)
+        return data, addr
+
+    def wait(self, timeout_s: float) -> bool:
+        """Whether a datagram is ready within ``timeout_s`` seconds."""
+        r, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        return bool(r)
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,178 @@
+"""``flysend sitl uav|ugv``: one simulated vehicle as a MAVLink 2 process on UDP.
+
+Software-in-the-loop in the sense of PX4/ArduPilot SITL: the vehicle speaks
+standard MAVLink 2 to its companion (the agent service) and to any ground
+station, on one or more ``udpin:``/``udpout:`` links; the flysend dialect adds
+the lockstep tick (FLYSEND_STEP) and the sensor output (FLYSEND_SENSOR_PATCH).
+It prints one line when it is ready (``uav sysid 1 ready on udpin:127.0.0.1:PORT``)
+and stops cleanly on SIGINT / SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import select
+import signal
+import sys
+import time
+from collections.abc import Sequence
+
+from protocol.errors import UserError
+from protocol.geo import CellFrame
+from protocol.ids import agent_sysid
+from protocol.udp import UdpEndpoint, parse_udp_url
+
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+"""Home (lat, lon, alt AMSL) of the local NED origin: the PX4 SITL default, Zurich."""
+
+
+def parse_home(text: str) -> tuple[float, float, float]:
+    """``LAT,LON[,ALT]`` -> (lat, lon, alt); UserError naming --home."""
+    parts = text.split(",")
+    try:
+        vals = [float(v) for v in parts]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 3):
+        raise UserError(f"--home: expected LAT,LON[,ALT] in degrees and metres, got {text!r}")
+    return vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0
+
+
+def scenario_cell_frame(sc, home: tuple[float, float, float] = DEFAULT_HOME) -> CellFrame:
+    """The :class:`CellFrame` of a scenario: its map's resolution and origin, home at the map frame origin."""
+    from sim_vehicles.mapio import load_map
+
+    grid = load_map(sc.map_path)
+    return CellFrame(sc.width, sc.height, float(grid.resolution), (float(grid.origin[0]), float(grid.origin[1])),
+                     home_lat_deg=home[0], home_lon_deg=home[1], home_alt_m=home[2])
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def register(sub) -> None:
+    from services.cmd_run import add_scenario_args
+
+    p = sub.add_parser("sitl", help="a simulated UAV or UGV speaking MAVLink 2 over UDP")
+    p.add_argument("kind", choices=("uav", "ugv"), help="uav (the supporter's) or ugv (a seeker's)")
+    add_scenario_args(p, framework=False)
+    p.add_argument("--seeker", type=int, help="ugv: the seeker K whose UGV this is (1..r)")
+    p.add_argument("--link", action="append", required=True, metavar="URL",
+                   help="udpin:127.0.0.1:PORT or udpout:127.0.0.1:PORT (repeatable; port 0 = any free port)")
+    p.add_argument("--gcs", action="append", default=[], metavar="URL",
+                   help="an extra link for a ground station, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--speedup", type=_positive, default=1.0, help="free-running: time factor (default 1)")
+    p.add_argument("--rate", type=_positive, default=1.0, help="free-running: steps per second at speedup 1")
+    p.add_argument("--lockstep", action="store_true", help="move only on FLYSEND_STEP ticks from the companion")
+    p.add_argument("--home", default=None, metavar="LAT,LON[,ALT]",
+                   help=f"position of the local origin (default {DEFAULT_HOME[0]},{DEFAULT_HOME[1]},{DEFAULT_HOME[2]:g})")
+    p.add_argument("--altitude", type=_positive, default=10.0, help="UAV flight altitude above home, m")
+    p.add_argument("--allow-any-interface", action="store_true", help="allow non-loopback link addresses")
+    p.set_defaults(func=cmd_sitl)
+
+
+def build_vehicle(args: argparse.Namespace):
+    """The :class:`SimVehicle` the arguments describe (scenario, team, kind, seeker)."""
+    from services.cmd_run import resolve_scenario
+    from sim_vehicles.vehicle import SimVehicle
+    from sim_vehicles.world import World
+
+    sc, team, _ = resolve_scenario(args)
+    if args.kind == "uav":
+        if args.seeker is not None:
+            raise UserError("--seeker: only for a ugv (the uav is the supporter's)")
+        agent, start, n = 0, team.supporter, sc.params.n_h
+    else:
+        r = len(team.seekers)
+        if args.seeker is None:
+            raise UserError(f"--seeker: required for a ugv (1..{r})")
+        if not 1 <= args.seeker <= r:
+            raise UserError(f"--seeker: {args.seeker} is not a seeker of this team (1..{r})")
+        agent, start, n = args.seeker, team.seekers[args.seeker - 1][0], sc.params.n_s
+    home = DEFAULT_HOME if args.home is None else parse_home(args.home)
+    try:
+        frame = scenario_cell_frame(sc, home)
+    except ValueError as exc:
+        raise UserError(f"--home: {exc}") from None
+    world = World(sc.occ, phi_obs=sc.params.phi_obs)
+    return SimVehicle(args.kind, agent_sysid(agent), world, tuple(start), n, frame, agent=agent,
+                      lockstep=args.lockstep, rate_hz=args.rate, speedup=args.speedup,
+                      altitude_m=args.altitude, phi_max=sc.params.phi_max)
+
+
+def cmd_sitl(args: argparse.Namespace) -> int:
+    from sim_vehicles.vehicle import VehicleFramer
+
+    urls = list(args.link) + list(args.gcs)
+    specs = [parse_udp_url(u, allow_any_interface=args.allow_any_interface) for u in urls]
+    vehicle = build_vehicle(args)
+    endpoints: list[UdpEndpoint] = []
+    try:
+        for s in specs:
+            endpoints.append(UdpEndpoint(s, allow_any_interface=args.allow_any_interface))
+        return _serve(vehicle, VehicleFramer(vehicle), endpoints, args.kind)
+    finally:
+        for e in endpoints:
+            e.close()
+
+
+def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str) -> int:
+    stop = []
+
+    def on_signal(signum, frame) -> None:
+        stop.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        print(f"{kind} sysid {vehicle.sysid} ready on {' '.join(e.url for e in endpoints)}", flush=True)
+        tick = 0.05 if vehicle.lockstep else min(0.05, 0.5 / vehicle.steps_per_s)
+        socks = {e.fileno(): e for e in endpoints}
+        while not stop:
+            now = time.monotonic()
+            for f in framer.poll(now):
+                for e in endpoints:
+                    e.send(f)
+            try:
+                ready, _, _ = select.select(list(socks), [], [], tick)
+            except InterruptedError:
+                continue
+            for fd in ready:
+                e = socks[fd]
+                while (got := e.recv()) is not None:
+                    data, addr = got
+                    for frame, broadcast in framer.feed(data, time.monotonic()):
+                        if broadcast:
+                            for other in endpoints:
+                                other.send(frame)
+                        else:
+                            e.send_to(frame, addr)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    print(f"{kind} sysid {vehicle.sysid} stopped", flush=True)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``flysend sitl ...`` without the rest of the CLI (``python -m sim_vehicles.sitl uav ...``)."""
+    from services.cli import OneLineParser
+
+    parser = OneLineParser(prog="flysend")
+    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
+    register(sub)
+    args = parser.parse_args(["sitl", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"flysend: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
