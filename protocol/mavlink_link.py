@@ -46,7 +46,9 @@ from protocol.mission import (
 from protocol.udp import UdpEndpoint
 from protocol.vehicle_link import VehicleLink, VehicleLinkError, VehicleObservation
 
+MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 MAV_CMD_MISSION_START = 300
+MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_RESULT_ACCEPTED = 0
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -251,12 +253,31 @@ class MavlinkCompanion(VehicleLink):
 
     def connect(self, timeout_s: float = 10.0) -> None:
         self._heard_heartbeat = False
-        self._heartbeat()
-        self._pump(lambda: self._heard_heartbeat, "HEARTBEAT from compid 1", self._heartbeat, timeout_s)
+
+        def hello() -> None:
+            # Our HEARTBEAT makes us known; asking for the vehicle's saves waiting up to its 1 s period.
+            self._heartbeat()
+            self._send(self.dialect.MAVLink_command_long_message(
+                self.sysid, AUTOPILOT_COMPID, MAV_CMD_REQUEST_MESSAGE, 0, 0.0, 0, 0, 0, 0, 0, 0))
+
+        hello()
+        self._pump(lambda: self._heard_heartbeat, "HEARTBEAT from compid 1", hello, timeout_s)
         result = self._command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         if result != MAV_RESULT_ACCEPTED:
             raise VehicleLinkError(f"vehicle sysid {self.sysid} refused to arm (MAV_RESULT {result})")
         self.connected = True
+
+    def reboot_vehicle(self) -> None:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN(1): a simulated vehicle restarts at its start cell, disarmed.
+
+        Then :meth:`connect` again. (Lets tests share one vehicle process.)
+        """
+        result = self._command(MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0)
+        if result != MAV_RESULT_ACCEPTED:
+            raise VehicleLinkError(f"vehicle sysid {self.sysid} refused to reboot (MAV_RESULT {result})")
+        self.connected = self.mission_running = False
+        self.loaded, self.mission_seq, self.position = [], None, None
+        self._patches.clear()
 
     def observe(self, step: int) -> VehicleObservation:
         if not 0 <= step <= 0xFFFFFFFF:

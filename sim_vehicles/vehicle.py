@@ -65,6 +65,7 @@ MAV_SEVERITY_INFO = 6
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
+MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 MAV_CMD_MISSION_START = 300
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_GET_MESSAGE_INTERVAL = 510
@@ -174,7 +175,8 @@ class SimVehicle:
         self.kind = kind
         self.sysid = sysid
         self.world = world
-        self.pos: Cell = (int(start[0]), int(start[1]))
+        self.start: Cell = (int(start[0]), int(start[1]))
+        self.pos: Cell = self.start
         self.n_sense = n_sense
         self.frame = cell_frame
         self.d = dialect
@@ -183,6 +185,12 @@ class SimVehicle:
         self.steps_per_s = rate_hz * speedup
         self.altitude_m = altitude_m
         self.phi_max = phi_max
+        self._init_state()
+
+    def _init_state(self) -> None:
+        """The state at power-on (also after MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN)."""
+        dialect, sysid, world = self.d, self.sysid, self.world
+        self.pos = self.start
         self.armed = False
         self.mission = MissionServer(dialect, sysid, AUTOPILOT_COMPID,
                                      accepted_frames={FRAME_GLOBAL, FRAME_GLOBAL_INT, FRAME_GLOBAL_RELATIVE_ALT,
@@ -198,15 +206,16 @@ class SimVehicle:
         self.uploads = 0
         self._last_obs: list[Any] = []
         self._codec = Codec(dialect, sysid, AUTOPILOT_COMPID,
-                            cell_codec=CellCodec.for_map(world.width, world.height, phi_max), phi_max=phi_max)
+                            cell_codec=CellCodec.for_map(world.width, world.height, self.phi_max),
+                            phi_max=self.phi_max)
         self._boot: float | None = None
         self._free_start: float | None = None
         self._intervals = dict(DEFAULT_INTERVALS)
         self._next_due: dict[int, float] = {}
-        self._params = [
+        self._params = self._params if hasattr(self, "_params") else [
             _Param("SYSID_THISMAV", float(sysid), 6),
-            _Param("FLYSEND_N_SENSE", float(n_sense), 6),
-            _Param("FLYSEND_CELL_M", float(cell_frame.resolution_m), 9),
+            _Param("FLYSEND_N_SENSE", float(self.n_sense), 6),
+            _Param("FLYSEND_CELL_M", float(self.frame.resolution_m), 9),
         ]
 
     # -- small helpers ----------------------------------------------------------
@@ -473,6 +482,12 @@ class SimVehicle:
                 self.guided_target = None
             self.armed = arm
             return ack(MAV_RESULT_ACCEPTED) + [self.heartbeat()]
+        if cmd == MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            if p[0] != 1:
+                return ack(MAV_RESULT_UNSUPPORTED)
+            # A reboot of the (simulated) autopilot: back to the power-on state at the start cell.
+            self._init_state()
+            return ack(MAV_RESULT_ACCEPTED)
         if cmd == MAV_CMD_MISSION_START:
             return self._mission_start(msg, int(p[0]) if math.isfinite(p[0]) else 0, ack)
         if cmd == MAV_CMD_DO_SET_MODE:
