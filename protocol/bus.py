@@ -19,6 +19,8 @@ Semantics both implementations keep:
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import queue
 import threading
 from abc import ABC, abstractmethod
@@ -49,8 +51,14 @@ class Subscription:
     :class:`BusClosed`.
     """
 
-    def __init__(self, keyexpr: str, on_close: Callable[[Subscription], None] | None = None):
-        self.keyexpr = keys.check_keyexpr(keyexpr)
+    def __init__(self, keyexpr: str | Sequence[str], on_close: Callable[[Subscription], None] | None = None):
+        # Several key expressions may feed one queue, so that one agent can
+        # wait on all of its inputs at once in arrival order.
+        exprs = (keyexpr,) if isinstance(keyexpr, str) else tuple(keyexpr)
+        if not exprs:
+            raise ValueError("a subscription needs at least one key expression")
+        self.keyexprs = tuple(keys.check_keyexpr(k) for k in exprs)
+        self.keyexpr = self.keyexprs[0] if len(self.keyexprs) == 1 else "|".join(self.keyexprs)
         self._items: deque[Received] = deque()
         self._cond = threading.Condition()
         self._closed = False
@@ -59,6 +67,10 @@ class Subscription:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def matches(self, key: str) -> bool:
+        """Whether a frame published on ``key`` reaches this subscription."""
+        return any(keys.key_matches(k, key) for k in self.keyexprs)
 
     def _deliver(self, key: str, frame: bytes) -> None:
         with self._cond:
@@ -122,8 +134,11 @@ class Bus(ABC):
         """Send ``frame`` on the concrete ``key`` to every matching subscription."""
 
     @abstractmethod
-    def subscribe(self, keyexpr: str) -> Subscription:
-        """Receive every frame published from now on a key matching ``keyexpr``."""
+    def subscribe(self, keyexpr: str | Sequence[str]) -> Subscription:
+        """Receive every frame published from now on a key matching ``keyexpr``.
+
+        A sequence of key expressions feeds one queue (arrival order kept).
+        """
 
     @abstractmethod
     def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
@@ -158,11 +173,11 @@ class MemoryBus(Bus):
         with self._lock:
             if self._closed:
                 raise BusClosed("publish on a closed MemoryBus")
-            targets = [s for s in self._subs if keys.key_matches(s.keyexpr, key)]
+            targets = [s for s in self._subs if s.matches(key)]
         for sub in targets:
             sub._deliver(key, frame)
 
-    def subscribe(self, keyexpr: str) -> Subscription:
+    def subscribe(self, keyexpr: str | Sequence[str]) -> Subscription:
         sub = Subscription(keyexpr, on_close=self._forget)
         with self._lock:
             if self._closed:
@@ -180,14 +195,14 @@ class MemoryBus(Bus):
         """How many open subscriptions match ``key`` now."""
         keys.check_key(key)
         with self._lock:
-            return sum(keys.key_matches(s.keyexpr, key) for s in self._subs)
+            return sum(s.matches(key) for s in self._subs)
 
     def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
         keys.check_key(key)
         deadline = monotonic() + timeout
         with self._lock:
             while True:
-                if sum(keys.key_matches(s.keyexpr, key) for s in self._subs) >= count:
+                if sum(s.matches(key) for s in self._subs) >= count:
                     return
                 if self._closed:
                     raise BusClosed("wait_for_subscribers on a closed MemoryBus")

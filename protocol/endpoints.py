@@ -48,12 +48,13 @@ class SeekerEndpoint(_Endpoint):
     """Seeker k: publishes its path requests, receives the map cells addressed to it."""
 
     def __init__(self, bus: Bus, run: str, seeker: int, cell_codec: CellCodec, map_size: tuple[int, int],
-                 **kw) -> None:
+                 *, listen: bool = True, **kw) -> None:
         super().__init__(seeker, cell_codec, map_size, **kw)
         self.bus = bus
         self.run = run
         self.request_key = keys.request_key(run, seeker)
-        self.cells_sub = bus.subscribe(keys.cells_key(run, seeker))
+        self.cells_key = keys.cells_key(run, seeker)
+        self.cells_sub = bus.subscribe(self.cells_key) if listen else None
 
     def send_request(self, req: PathRequest) -> None:
         for frame in self.codec.encode(req):
@@ -62,31 +63,98 @@ class SeekerEndpoint(_Endpoint):
     def poll_cells(self) -> list[MapCells]:
         out = []
         for key, frame in self.cells_sub.drain():
-            out.extend(v for v in self._feed(key, frame) if isinstance(v, MapCells) and v.seeker == self.agent)
+            out.extend(self.decode_cells(key, frame))
         return out
+
+    def decode_cells(self, key: str, frame: bytes) -> list[MapCells]:
+        """The map-cell values a frame on this seeker's cells key completes."""
+        return [v for v in self._feed(key, frame) if isinstance(v, MapCells) and v.seeker == self.agent]
 
 
 class SupporterEndpoint(_Endpoint):
     """The supporter: receives every seeker's requests, sends map cells through the budget gate."""
 
     def __init__(self, bus: Bus, run: str, cell_codec: CellCodec, map_size: tuple[int, int], *,
-                 budget_bits: int | None, period_steps: int = 1, **kw) -> None:
+                 budget_bits: int | None, period_steps: int = 1, listen: bool = True, **kw) -> None:
         super().__init__(SUPPORTER_AGENT, cell_codec, map_size, **kw)
         self.run = run
         self.gate = BudgetGate(bus, budget_bits, cell_codec.b0, period_steps)
-        self.requests_sub = bus.subscribe(keys.all_requests(run))
+        self.requests_sub = bus.subscribe(keys.all_requests(run)) if listen else None
 
     def poll_requests(self, step: int) -> dict[int, PathRequest]:
         """This step's requests, one per seeker (a later one replaces an earlier one)."""
         out: dict[int, PathRequest] = {}
         for key, frame in self.requests_sub.drain():
-            _, sid = keys.parse_key(key)
-            for v in self._feed(key, frame):
-                # A request counts only on its own seeker's key and for this step.
-                if isinstance(v, PathRequest) and v.seeker == sid and v.step == step:
-                    out[v.seeker] = v
+            for v in self.decode_requests(key, frame, step):
+                out[v.seeker] = v
         return out
+
+    def decode_requests(self, key: str, frame: bytes, step: int) -> list[PathRequest]:
+        """Requests a frame completes; one counts only on its own seeker's key and for ``step``."""
+        _, sid = keys.parse_key(key)
+        return [v for v in self._feed(key, frame)
+                if isinstance(v, PathRequest) and v.seeker == sid and v.step == step]
 
     def send_cells(self, msg: MapCells) -> None:
         for frame in self.codec.encode(msg):
             self.gate.publish(keys.cells_key(self.run, msg.seeker), frame)
+
+
+class ClockEndpoint:
+    """The lockstep clock's side: publish ticks, collect every agent's step reports and final reports."""
+
+    def __init__(self, bus: Bus, run: str, cell_codec: CellCodec, map_size: tuple[int, int], **kw) -> None:
+        from protocol.ids import CLOCK_SYSID
+
+        self.bus = bus
+        self.run = run
+        self.codec = Codec(flysend, CLOCK_SYSID, COMPANION_COMPID, cell_codec=cell_codec, signing=kw.get("signing"))
+        self.decoder = Decoder(flysend, cell_codec=cell_codec, map_size=map_size, signing=kw.get("signing"))
+        self.done_sub = bus.subscribe(keys.all_done(run))
+        self.report_sub = bus.subscribe(keys.all_reports(run))
+        self.tick_key = keys.tick_key(run)
+
+    def tick(self, step: int, state=None) -> None:
+        from protocol.messages import RunState, StepTick
+
+        for frame in self.codec.encode(StepTick(step, RunState.RUNNING if state is None else state)):
+            self.bus.publish(self.tick_key, frame)
+
+    def next_done(self, timeout: float):
+        """The next StepDone value from any agent (raises BusTimeout)."""
+        from protocol.messages import StepDone
+
+        while True:
+            key, frame = self.done_sub.get(timeout)
+            for v in self.decoder.feed(frame):
+                if isinstance(v, StepDone) and keys.parse_key(key)[1] == v.agent:
+                    return v
+
+    def next_report(self, timeout: float) -> tuple[int, bytes]:
+        key, payload = self.report_sub.get(timeout)
+        return keys.parse_key(key)[1], payload
+
+
+class AgentClock:
+    """An agent's side of the lockstep clock: report steps and the final report.
+
+    Ticks arrive in the agent's own inbox (see ``services.agents``).
+    """
+
+    def __init__(self, bus: Bus, run: str, agent: int, codec: Codec, decoder: Decoder) -> None:
+        self.bus = bus
+        self.run = run
+        self.agent = agent
+        self.codec = codec
+        self.decoder = decoder
+        self.done_key = keys.done_key(run, agent)
+
+    def done(self, step: int, status=None) -> None:
+        from protocol.messages import StepDone, StepStatus
+
+        msg = StepDone(self.agent, step, StepStatus.OK if status is None else status)
+        for frame in self.codec.encode(msg):
+            self.bus.publish(self.done_key, frame)
+
+    def report(self, payload: bytes) -> None:
+        self.bus.publish(keys.report_key(self.run, self.agent), payload)

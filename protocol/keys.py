@@ -15,6 +15,7 @@ key                                    kind     carries
 ``flysend/<run>/vehicle/<sysid>/tx``   tx       frames a vehicle link sends
 ``flysend/<run>/vehicle/<sysid>/rx``   rx       frames a vehicle link receives
 ``flysend/<run>/sensor/<agent>``       sensor   agent ``agent``'s sensor patches
+``flysend/<run>/report/<agent>``       report   agent ``agent``'s final report (JSON, not MAVLink)
 =====================================  =======  =====================================
 
 Wildcards (for subscribers only): ``flysend/<run>/**`` (everything in a run,
@@ -44,7 +45,7 @@ _RUN_RE = re.compile(r"[A-Za-z0-9_-]+\Z")
 _TOKEN_RE = re.compile(r"[A-Za-z0-9_-]+\Z")
 _FORBIDDEN = set("#?$")
 
-KINDS = ("request", "cells", "ack", "tick", "done", "tx", "rx", "sensor")
+KINDS = ("request", "cells", "ack", "tick", "done", "tx", "rx", "sensor", "report")
 """Every kind :func:`parse_key` can return."""
 
 
@@ -106,6 +107,16 @@ def sensor_key(run: str, agent: int) -> str:
     return f"{run_prefix(run)}/sensor/{_check_id('agent', agent)}"
 
 
+def report_key(run: str, agent: int) -> str:
+    """Agent ``agent``'s final report of a run (a JSON document, the one non-MAVLink payload)."""
+    return f"{run_prefix(run)}/report/{_check_id('agent', agent)}"
+
+
+def all_reports(run: str) -> str:
+    """Every agent's final report (for the clock owner)."""
+    return f"{run_prefix(run)}/report/*"
+
+
 def all_keys(run: str) -> str:
     """``flysend/<run>/**``: every key of one run (for a recorder)."""
     return f"{run_prefix(run)}/**"
@@ -135,6 +146,7 @@ _PARSE = [
     (re.compile(r"vehicle/(\d+)/tx"), "tx"),
     (re.compile(r"vehicle/(\d+)/rx"), "rx"),
     (re.compile(r"sensor/(\d+)"), "sensor"),
+    (re.compile(r"report/(\d+)"), "report"),
 ]
 
 

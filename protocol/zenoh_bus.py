@@ -13,6 +13,8 @@ token ``flysend_bus/sub/<token>/<keyexpr>`` (see :mod:`protocol.keys`), and
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import itertools
 import threading
 import uuid
@@ -52,7 +54,7 @@ class ZenohBus(Bus):
             ) from exc
         self._lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._subs: dict[Subscription, tuple[object, object]] = {}
+        self._subs: dict[Subscription, list[tuple[object, object]]] = {}
         self._token_base = uuid.uuid4().hex[:16]
         self._token_seq = itertools.count()
         self._closed = False
@@ -84,7 +86,7 @@ class ZenohBus(Bus):
             raise BusClosed("publish on a closed ZenohBus")
         self._publisher(key).put(bytes(frame))
 
-    def subscribe(self, keyexpr: str) -> Subscription:
+    def subscribe(self, keyexpr: str | Sequence[str]) -> Subscription:
         sub = Subscription(keyexpr, on_close=self._unsubscribe)
         deliver = sub._deliver
 
@@ -94,24 +96,25 @@ class ZenohBus(Bus):
         with self._lock:
             if self._closed:
                 raise BusClosed("subscribe on a closed ZenohBus")
-            zsub = self._session.declare_subscriber(keyexpr, on_sample)
-            # Declared after the subscriber, so whoever sees the token can already reach it.
-            token_id = f"{self._token_base}-{next(self._token_seq)}"
-            token = self._session.liveliness().declare_token(keys.subscription_token_key(token_id, keyexpr))
-            self._subs[sub] = (zsub, token)
+            entries = []
+            for expr in sub.keyexprs:
+                zsub = self._session.declare_subscriber(expr, on_sample)
+                # Declared after the subscriber, so whoever sees the token can already reach it.
+                token_id = f"{self._token_base}-{next(self._token_seq)}"
+                token = self._session.liveliness().declare_token(keys.subscription_token_key(token_id, expr))
+                entries.append((zsub, token))
+            self._subs[sub] = entries
         return sub
 
     def _unsubscribe(self, sub: Subscription) -> None:
         with self._lock:
-            entry = self._subs.pop(sub, None)
-        if entry is None:
-            return
-        zsub, token = entry
-        try:
-            token.undeclare()
-            zsub.undeclare()
-        except zenoh.ZError:
-            pass  # the session is already closed; nothing left to undeclare
+            entries = self._subs.pop(sub, None)
+        for zsub, token in entries or ():
+            try:
+                token.undeclare()
+                zsub.undeclare()
+            except zenoh.ZError:
+                pass  # the session is already closed; nothing left to undeclare
 
     def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
         """Block until ``count`` subscriptions (in any process, this one included) match ``key``.

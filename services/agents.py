@@ -1,0 +1,430 @@
+"""The agent services: thin process adapters around the same algorithm objects.
+
+Each service owns one algorithm object (``services.seeker.Seeker`` or
+``services.supporter.Supporter``), a vehicle link (``protocol.vehicle_link``)
+and the bus, and runs the lockstep step of docs/hil.md — the step order of
+``services.simulator``, so a multi-process run equals the in-process run
+number for number. The clock service ticks, records the wire log and writes
+``result.json``.
+
+Wall-clock timeouts here are watchdogs only (a dead peer must not hang a run);
+no algorithm reads the clock.
+"""
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from protocol import keys
+from protocol.bus import Bus, BusTimeout
+from protocol.cells import CellCodec, cell_bits
+from protocol.codec import Decoder
+from protocol.dialect import flysend
+from protocol.endpoints import AgentClock, ClockEndpoint, SeekerEndpoint, SupporterEndpoint
+from protocol.ids import SUPPORTER_AGENT
+from protocol.messages import MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
+from protocol.vehicle_link import VehicleLink, VehicleLinkError
+from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
+from services.seeker import Seeker
+from services.simulator import RunResult, SeekerResult
+from services.supporter import Supporter
+
+UAV_LOOKAHEAD = 64
+"""Cells of the supporter's upcoming path loaded into the UAV's mission at once."""
+
+
+class ServiceError(RuntimeError):
+    """A service could not go on (a peer went silent, a vehicle disagreed)."""
+
+
+@dataclass
+class RunSpec:
+    """What every process of one run agrees on."""
+
+    sc: Scenario
+    framework: str
+    budget_cells: int
+    team: Team
+    trial: int | None
+    run_id: str
+
+    @property
+    def policy(self) -> str:
+        return FRAMEWORKS[self.framework][0]
+
+    @property
+    def exploration(self) -> str:
+        return FRAMEWORKS[self.framework][1]
+
+    @property
+    def seeker_ids(self) -> list[int]:
+        return list(range(1, len(self.team.seekers) + 1))
+
+    @property
+    def b0(self) -> int:
+        return scenario_b0(self.sc)
+
+    @property
+    def budget_bits(self) -> int | None:
+        return self.budget_cells * self.b0 if self.policy == "milp" else None
+
+    @property
+    def map_size(self) -> tuple[int, int]:
+        return (self.sc.width, self.sc.height)
+
+    @property
+    def agents(self) -> list[int]:
+        """Agents that take part in the lockstep (UI has no supporter)."""
+        return ([] if self.policy == "none" else [SUPPORTER_AGENT]) + self.seeker_ids
+
+    def cell_codec(self) -> CellCodec:
+        occ_bits, coord_bits, _ = cell_bits(self.sc.width, self.sc.height, self.sc.params.phi_max)
+        return CellCodec(occ_bits, coord_bits, self.b0)
+
+
+def _pack(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()
+
+
+def _unpack(s: str, dtype, shape) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(s), dtype=dtype).reshape(shape).copy()
+
+
+class _Service:
+    agent: int
+
+    def __init__(self, spec: RunSpec, bus: Bus, link: VehicleLink, inputs: list[str], *, timeout_s: float = 60.0,
+                 signing=None) -> None:
+        self.spec = spec
+        self.bus = bus
+        self.link = link
+        self.timeout_s = timeout_s
+        self.signing = signing
+        # One queue for every input, the tick included: once the clock sees
+        # every agent's inbox on the tick key, no agent can miss a frame.
+        self.inbox = bus.subscribe(inputs + [keys.tick_key(spec.run_id)])
+
+    def _wait_consumers(self, counts: dict[str, int]) -> None:
+        """Before the first publish: wait until each output key reaches its consumers' inboxes."""
+        for key, count in counts.items():
+            try:
+                self.bus.wait_for_subscribers(key, count, self.timeout_s)
+            except BusTimeout:
+                raise ServiceError(f"agent {self.agent}: fewer than {count} subscribers on {key} "
+                                   f"after {self.timeout_s} s") from None
+
+    def _next(self):
+        try:
+            return self.inbox.get(self.timeout_s)
+        except BusTimeout:
+            raise ServiceError(f"agent {self.agent}: nothing heard on the bus for {self.timeout_s} s") from None
+
+    def _observe(self, step: int):
+        try:
+            return self.link.observe(step)
+        except VehicleLinkError as exc:
+            raise ServiceError(f"agent {self.agent}: vehicle: {exc}") from None
+
+
+class SeekerService(_Service):
+    """Seeker k's companion computer: planning, path requests, merging received cells."""
+
+    def __init__(self, spec: RunSpec, sid: int, bus: Bus, link: VehicleLink, **kw) -> None:
+        self.agent = sid
+        super().__init__(spec, bus, link, [keys.cells_key(spec.run_id, sid)], **kw)
+        start, goal = spec.team.seekers[sid - 1]
+        self.seeker = Seeker(sid, start, goal, spec.sc.occ.shape, spec.sc.params)
+        self.ep = SeekerEndpoint(bus, spec.run_id, sid, spec.cell_codec(), spec.map_size, listen=False,
+                                 signing=self.signing)
+        self.tick_decoder = Decoder(flysend, cell_codec=spec.cell_codec(), map_size=spec.map_size,
+                                    signing=self.signing)
+        self.clock = AgentClock(bus, spec.run_id, sid, self.ep.codec, self.tick_decoder)
+        self.steps = 0
+        self._pending: tuple[int, int] | None = None
+
+    def _wait_cells(self, step: int) -> MapCells:
+        while True:
+            key, frame = self._next()
+            if key != self.ep.cells_key:
+                continue
+            for m in self.ep.decode_cells(key, frame):
+                if m.step == step:
+                    return m
+
+    def _wait_tick(self) -> StepTick:
+        while True:
+            key, frame = self._next()
+            if keys.parse_key(key)[0] != "tick":
+                continue
+            for v in self.tick_decoder.feed(frame):
+                if isinstance(v, StepTick):
+                    return v
+
+    def run(self) -> dict:
+        s = self.seeker
+        talks = self.spec.policy != "none"
+        # Consumers: the supporter's inbox and the recorder; the clock, the
+        # recorder (and the supporter) for our step reports.
+        want = {self.clock.done_key: 3 if talks else 2}
+        if talks:
+            want[self.ep.request_key] = 2
+        self._wait_consumers(want)
+        observed = -1
+        while True:
+            tick = self._wait_tick()
+            k = tick.step
+            if k != observed:
+                obs = self._observe(k)
+                observed = k
+                if self._pending is not None:
+                    if obs.position != self._pending:
+                        raise ServiceError(f"seeker {s.sid}: vehicle at {obs.position}, expected {self._pending}")
+                    s.moved(obs.position)
+                    self.steps += 1
+                    self._pending = None
+                if not s.failed:
+                    s.observe(obs.patch.cells())
+                s.check_status()
+            if tick.state != RunState.RUNNING:
+                break
+            if s.arrived or s.failed:
+                self.clock.done(k, StepStatus.ARRIVED if s.arrived else StepStatus.FAILED)
+                continue
+            if talks:
+                self.ep.send_request(s.request(k))
+                s.receive(self._wait_cells(k).cells)
+            target = s.next_cell()
+            if target is not None:
+                if self.link.move(target):
+                    self._pending = target
+                else:
+                    s.blocked(target)
+            self.clock.done(k, StepStatus.OK)
+        report = self.report()
+        self.clock.report(json.dumps(report).encode())
+        return report
+
+    def report(self) -> dict:
+        s = self.seeker
+        return {
+            "agent": s.sid, "start": list(s.start), "goal": list(s.goal), "reached": s.arrived, "failed": s.failed,
+            "cost": s.travelled_cost(), "steps": self.steps, "cells_received": s.cells_received,
+            "trajectory": [list(c) for c in s.trajectory],
+            "belief": _pack(s.belief.astype(np.int16)), "known": _pack(s.known), "sensed": _pack(s.sensed),
+            "received": _pack(s.received),
+        }
+
+
+class SupporterService(_Service):
+    """The UAV's companion computer: exploration, VoI, allocation, sending cells."""
+
+    agent = SUPPORTER_AGENT
+
+    def __init__(self, spec: RunSpec, bus: Bus, link: VehicleLink, **kw) -> None:
+        super().__init__(spec, bus, link, [keys.all_requests(spec.run_id), keys.all_done(spec.run_id)], **kw)
+        self.supporter = Supporter(spec.sc.occ.shape, spec.team.supporter, spec.sc.params, spec.seeker_ids,
+                                   spec.exploration, spec.policy, spec.budget_cells if spec.policy == "milp" else None,
+                                   spec.b0)
+        self.ep = SupporterEndpoint(bus, spec.run_id, spec.cell_codec(), spec.map_size,
+                                    budget_bits=spec.budget_bits, period_steps=spec.sc.params.T, listen=False,
+                                    signing=self.signing)
+        self.clock = AgentClock(bus, spec.run_id, SUPPORTER_AGENT, self.ep.codec, self.ep.decoder)
+        self._pending: tuple[int, int] | None = None
+        self._buffer: list[tuple[str, bytes]] = []
+
+    def run(self) -> dict:
+        sup = self.supporter
+        want = {keys.cells_key(self.spec.run_id, sid): 2 for sid in self.spec.seeker_ids}
+        want[self.clock.done_key] = 3  # the clock, the recorder and our own inbox
+        self._wait_consumers(want)
+        observed = -1
+        while True:
+            tick = self._gather()
+            k = tick.step
+            if k != observed:
+                obs = self._observe(k)
+                observed = k
+                if self._pending is not None:
+                    if obs.position != self._pending:
+                        raise ServiceError(f"supporter: vehicle at {obs.position}, expected {self._pending}")
+                    sup.moved(obs.position)
+                    self._pending = None
+                sup.observe(obs.patch.cells())
+            if tick.state != RunState.RUNNING:
+                break
+            requests = self._wait_seekers(k)
+            active = [sid for sid in self.spec.seeker_ids if sid in requests]
+            if active:
+                msgs, _ = sup.step(k, requests, active)
+                for m in msgs:
+                    self.ep.send_cells(m)
+                nxt = sup.next_cell()
+                path = [nxt] + sup.nav.upcoming(nxt, UAV_LOOKAHEAD - 1)
+                self.link.set_path(path)
+                self._pending = nxt
+            self.clock.done(k, StepStatus.OK)
+        report = self.report()
+        self.clock.report(json.dumps(report).encode())
+        return report
+
+    def _gather(self) -> StepTick:
+        """Wait for the next tick; seekers may be faster than it, so keep their frames."""
+        while True:
+            key, frame = self._next()
+            kind, _ = keys.parse_key(key)
+            if kind == "tick":
+                for v in self.ep.decoder.feed(frame):
+                    if isinstance(v, StepTick):
+                        return v
+            elif kind in ("request", "done"):
+                self._buffer.append((key, frame))
+
+    def _wait_seekers(self, k: int) -> dict[int, PathRequest]:
+        """Until every seeker sent its request of step k or said it is out (ARRIVED/FAILED)."""
+        requests: dict[int, PathRequest] = {}
+        status: dict[int, int] = {}
+        pending = list(self._buffer)
+        self._buffer.clear()
+        want = set(self.spec.seeker_ids)
+        while True:
+            for key, frame in pending:
+                kind, ident = keys.parse_key(key)
+                if kind == "request":
+                    for r in self.ep.decode_requests(key, frame, k):
+                        requests[r.seeker] = r
+                elif kind == "done" and ident != SUPPORTER_AGENT:
+                    for v in self.ep.decoder.feed(frame):
+                        if isinstance(v, StepDone) and v.agent == ident and v.step == k and v.status != StepStatus.OK:
+                            status[v.agent] = v.status
+            pending = []
+            if want <= set(requests) | set(status):
+                return requests
+            key, frame = self._next()
+            if keys.parse_key(key)[0] in ("request", "done"):
+                pending.append((key, frame))
+
+    def report(self) -> dict:
+        sup = self.supporter
+        st = self.ep.gate.stats()
+        return {
+            "agent": SUPPORTER_AGENT, "cells_sent": sup.cells_sent, "trajectory": [list(c) for c in sup.trajectory],
+            "wire_bytes": sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells")),
+            "max_bits_per_period": st["max_bits_per_period"], "budget_refused": st["refused"],
+        }
+
+
+class ClockService:
+    """The lockstep clock and recorder: ticks, wire log, and result.json from the agents' reports."""
+
+    def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
+                 wire_log: bool = True, signing=None) -> None:
+        self.spec = spec
+        self.bus = bus
+        self.out = Path(out_dir) if out_dir is not None else None
+        self.timeout_s = timeout_s
+        self.ep = ClockEndpoint(bus, spec.run_id, spec.cell_codec(), spec.map_size, signing=signing)
+        self.tap = bus.subscribe(keys.all_keys(spec.run_id))
+        self.writer = None
+        if self.out is not None and wire_log:
+            from protocol.wirelog import WireLogWriter
+            from services.cmd_run import run_metadata
+
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.writer = WireLogWriter(self.out / "wire.mcap",
+                                        metadata=run_metadata(spec.sc, spec.framework, spec.budget_cells,
+                                                              spec.trial, spec.run_id))
+        self.step_wall_s: list[float] = []
+
+    def _record(self, step: int) -> None:
+        from services.recording import STEP_NS
+
+        frames = self.tap.drain()
+        if self.writer is None:
+            return
+        for key, frame in frames:
+            if keys.parse_key(key)[0] == "report":
+                self.writer._add_json(key, "flysend.Report", {"type": "object"}, json.loads(frame), step * STEP_NS, step)
+            else:
+                self.writer.log_frame(key, frame, step * STEP_NS, step)
+        self.writer.end_step(step)
+
+    def run(self) -> RunResult:
+        spec = self.spec
+        agents = spec.agents
+        seekers = set(spec.seeker_ids)
+        # Every agent subscribes to ticks last, so once all of them (and our
+        # recorder) match the tick key, every input of every agent is declared.
+        self.bus.wait_for_subscribers(self.ep.tick_key, len(agents) + 1, self.timeout_s)
+        max_steps = spec.sc.max_steps
+        step = 0
+        try:
+            for step in range(max_steps + 1):
+                if step == max_steps:
+                    break
+                self.ep.tick(step)
+                out = self._wait_done(step, agents)
+                self._record(step)
+                if seekers <= out:
+                    break
+            self.ep.tick(step, RunState.FINISHED)
+            reports = self._wait_reports(agents)
+            self._record(step)
+        finally:
+            if self.writer is not None:
+                self.writer.close()
+        res = self.result(reports, step)
+        if self.out is not None:
+            from services.cmd_run import write_result
+
+            write_result(res, self.out)
+        return res
+
+    def _wait_done(self, step: int, agents: list[int]) -> set[int]:
+        """Every agent's StepDone(step); returns the seekers that are out (ARRIVED or FAILED)."""
+        seen: dict[int, int] = {}
+        while set(agents) - set(seen):
+            try:
+                d = self.ep.next_done(self.timeout_s)
+            except BusTimeout:
+                missing = sorted(set(agents) - set(seen))
+                raise ServiceError(f"clock: no step {step} report from agent(s) {missing} "
+                                   f"within {self.timeout_s} s") from None
+            if d.step == step:
+                seen[d.agent] = d.status
+        return {a for a, st in seen.items() if a != SUPPORTER_AGENT and st != StepStatus.OK}
+
+    def _wait_reports(self, agents: list[int]) -> dict[int, dict]:
+        reports: dict[int, dict] = {}
+        while set(agents) - set(reports):
+            try:
+                agent, payload = self.ep.next_report(self.timeout_s)
+            except BusTimeout:
+                missing = sorted(set(agents) - set(reports))
+                raise ServiceError(f"clock: no final report from agent(s) {missing}") from None
+            reports[agent] = json.loads(payload)
+        return reports
+
+    def result(self, reports: dict[int, dict], steps: int) -> RunResult:
+        spec = self.spec
+        shape = spec.sc.occ.shape
+        seekers = []
+        for sid in spec.seeker_ids:
+            r = reports[sid]
+            seekers.append(SeekerResult(
+                sid, tuple(r["start"]), tuple(r["goal"]), r["reached"], r["cost"], r["steps"], r["cells_received"],
+                [tuple(c) for c in r["trajectory"]], _unpack(r["sensed"], bool, shape),
+                _unpack(r["received"], bool, shape), _unpack(r["belief"], np.int16, shape),
+                _unpack(r["known"], bool, shape)))
+        sup = reports.get(SUPPORTER_AGENT)
+        res = RunResult(spec.framework, spec.budget_cells if spec.policy == "milp" else None, spec.b0, spec.sc.name,
+                        spec.trial, seekers, sup["cells_sent"] if sup else 0, steps,
+                        [tuple(c) for c in sup["trajectory"]] if sup else [spec.team.supporter])
+        res.wire_bytes = sup["wire_bytes"] if sup else 0
+        res.extra["max_bits_per_period"] = sup["max_bits_per_period"] if sup else 0
+        res.extra["budget_refused"] = sup["budget_refused"] if sup else 0
+        res.extra["processes"] = True
+        return res
