@@ -13,6 +13,9 @@ import sys
 # module path -> its register() adds one or more sub-commands.
 COMMAND_MODULES = [
     "services.cmd_run",
+    "services.cmd_launch",
+    "services.cmd_service",
+    "sim_vehicles.sitl",
     "protocol.logcli",
 ]
 

@@ -1,0 +1,206 @@
+"""``flysend service clock|supporter|seeker``: one agent as its own process.
+
+Every service takes the scenario arguments of ``flysend run`` (so all
+processes of a run agree on the map, the team and the budget), a run id, the
+shared Zenoh arguments, and — for the supporter and the seekers — the URL of
+its vehicle (``udpout:127.0.0.1:PORT`` to a ``flysend sitl`` process, or
+``inprocess`` for a simulated vehicle inside the service).
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from protocol.errors import UserError
+
+
+def _spec(args: argparse.Namespace):
+    from protocol.keys import check_run_id
+    from services.agents import RunSpec
+    from services.cmd_run import resolve_scenario
+
+    sc, team, budget = resolve_scenario(args)
+    try:
+        run_id = check_run_id(args.run_id)
+    except ValueError as exc:
+        raise UserError(f"--run-id: {exc}") from None
+    return RunSpec(sc, args.framework, budget, team, args.trial, run_id)
+
+
+def _bus(args: argparse.Namespace):
+    from protocol.zenoh_bus import ZenohBus, ZenohOpenError
+    from protocol.zenoh_config import endpoint_from_args
+
+    try:
+        return ZenohBus(endpoint_from_args(args))
+    except ZenohOpenError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _signing(args: argparse.Namespace):
+    import os
+
+    from protocol.signing import SigningConfig, load_signing_key, timestamp_from_seconds
+
+    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
+    if key is None:
+        return None
+    # Lockstep runs sign with the simulated clock; the wall clock is never read here.
+    counter = {"t": 0}
+
+    def ts() -> int:
+        counter["t"] += 1
+        return timestamp_from_seconds(0) + counter["t"]
+
+    return SigningConfig(key, 0, ts)
+
+
+def _link(args: argparse.Namespace, spec, agent: int):
+    """The vehicle link of ``agent`` (0 = the UAV, k = UGV k)."""
+    from protocol.ids import agent_sysid
+    from protocol.mavlink_link import MavlinkVehicleLink
+    from sim_vehicles.sitl import DEFAULT_HOME, parse_home, scenario_cell_frame
+
+    home = DEFAULT_HOME if args.home is None else parse_home(args.home)
+    frame = scenario_cell_frame(spec.sc, home)
+    if args.vehicle == "inprocess":
+        from sim_vehicles.links import InProcessVehicleLink
+        from sim_vehicles.vehicle import SimVehicle
+        from sim_vehicles.world import World
+
+        p = spec.sc.params
+        world = World(spec.sc.occ, p.phi_obs)
+        start = spec.team.supporter if agent == 0 else spec.team.seekers[agent - 1][0]
+        vehicle = SimVehicle("uav" if agent == 0 else "ugv", agent_sysid(agent), world, start,
+                             p.n_h if agent == 0 else p.n_s, frame, phi_max=p.phi_max)
+        return InProcessVehicleLink(vehicle, timeout_s=args.timeout_s)
+    try:
+        return MavlinkVehicleLink(args.vehicle, sysid=agent_sysid(agent), cell_frame=frame,
+                                  timeout_s=args.timeout_s)
+    except ValueError as exc:
+        raise UserError(f"--vehicle: {exc}") from None
+
+
+def _install_signal_handlers() -> None:
+    def stop(signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+
+
+def cmd_clock(args: argparse.Namespace) -> int:
+    from services.agents import ClockService, ServiceError
+    from services.tables import table1
+    from services.config import FRAMEWORK_LABELS
+
+    _install_signal_handlers()
+    spec = _spec(args)
+    with _bus(args) as bus:
+        clock = ClockService(spec, bus, Path(args.out), timeout_s=args.timeout_s, wire_log=not args.no_wire_log,
+                             signing=_signing(args))
+        print(f"clock ready: run {spec.run_id}, {len(spec.agents)} agent(s)", flush=True)
+        try:
+            res = clock.run()
+        except ServiceError as exc:
+            raise UserError(str(exc)) from None
+    print(table1([(FRAMEWORK_LABELS[spec.framework], res)]), flush=True)
+    print(f"result: {Path(args.out) / 'result.json'}", flush=True)
+    return 0
+
+
+def _run_agent(args: argparse.Namespace, agent: int) -> int:
+    from protocol.vehicle_link import VehicleLinkError
+    from services.agents import SeekerService, ServiceError, SupporterService
+
+    _install_signal_handlers()
+    spec = _spec(args)
+    if agent > len(spec.team.seekers):
+        raise UserError(f"--seeker: the team has {len(spec.team.seekers)} seekers, not {agent}")
+    if agent == 0 and spec.policy == "none":
+        raise UserError("the UI framework communicates nothing: it runs no supporter")
+    with _bus(args) as bus, _link(args, spec, agent) as link:
+        try:
+            link.connect(args.timeout_s)
+        except VehicleLinkError as exc:
+            raise UserError(f"--vehicle {args.vehicle}: {exc}") from None
+        if agent == 0:
+            svc = SupporterService(spec, bus, link, timeout_s=args.timeout_s, signing=_signing(args))
+        else:
+            svc = SeekerService(spec, agent, bus, link, timeout_s=args.timeout_s, signing=_signing(args))
+        name = "supporter" if agent == 0 else f"seeker {agent}"
+        print(f"{name} ready: run {spec.run_id}, vehicle {args.vehicle}", flush=True)
+        try:
+            report = svc.run()
+        except ServiceError as exc:
+            raise UserError(str(exc)) from None
+    if agent == 0:
+        print(f"supporter done: {report['cells_sent']} cells sent", flush=True)
+    else:
+        state = "reached its goal" if report["reached"] else "did not reach its goal"
+        print(f"seeker {agent} done: {state}, cost {report['cost']:.1f}, {report['steps']} steps", flush=True)
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    from protocol.zenoh_config import add_zenoh_args
+    from services.cmd_run import add_scenario_args
+
+    add_scenario_args(p)
+    p.add_argument("--run-id", default="run", help="the run's key prefix on the bus (default: %(default)s)")
+    p.add_argument("--timeout-s", type=_positive_float, default=60.0,
+                   help="watchdog: give up when a peer is silent this long (wall time; default %(default)s)")
+    p.add_argument("--signing-key-file", help="MAVLink 2 signing key file (64 hex digits); "
+                   "or set FLYSEND_SIGNING_KEY")
+    add_zenoh_args(p)
+
+
+def register(sub) -> None:
+    svc = sub.add_parser("service", help="run one agent service (used by `flysend launch` and docker-compose)")
+    kinds = svc.add_subparsers(dest="service", metavar="SERVICE")
+    kinds.required = True
+
+    c = kinds.add_parser("clock", help="the lockstep clock and recorder; writes result.json and wire.mcap")
+    add_common(c)
+    c.add_argument("--out", required=True, help="output directory")
+    c.add_argument("--no-wire-log", action="store_true", help="do not write wire.mcap")
+    c.set_defaults(func=cmd_clock)
+
+    for name in ("supporter", "seeker"):
+        p = kinds.add_parser(name, help=f"the {name} service")
+        add_common(p)
+        if name == "seeker":
+            p.add_argument("--seeker", type=_positive_int, required=True, help="which seeker (1-indexed)")
+        p.add_argument("--vehicle", required=True,
+                       help="its vehicle: udpout:127.0.0.1:PORT / udpin:... (a flysend sitl or an autopilot), "
+                       "or 'inprocess'")
+        p.add_argument("--home", default=None, metavar="LAT,LON[,ALT]", help="home of the map frame")
+        p.set_defaults(func=(lambda a: _run_agent(a, 0)) if name == "supporter"
+                       else (lambda a: _run_agent(a, a.seeker)))
+
+
+if __name__ == "__main__":
+    from services.cli import main
+
+    sys.exit(main(["service", *sys.argv[1:]]))
