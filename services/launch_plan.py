@@ -351,7 +351,8 @@ def register(sub) -> None:
                    help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
     p.set_defaults(func=cmd_launch)
 
-    d = sub.add_parser("plan", help=argparse.SUPPRESS,
+    # No help=: Python 3.11 lists even a SUPPRESSed sub-command; without help it is not listed.
+    d = sub.add_parser("plan",
                        description="debug: print the command lines `flysend launch` would start")
     add_launch_args(d)
     d.add_argument("--topology", choices=TOPOLOGIES, default="local")
