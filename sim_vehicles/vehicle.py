@@ -73,6 +73,10 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 
+# PX4 custom (main, sub) modes, which MAVSDK uses for any autopilot it does not know.
+PX4_AUTO_MISSION = (4.0, 4.0)
+PX4_AUTO_LOITER = (4.0, 3.0)
+
 # NAV commands whose x/y is a position to go to (the rest are passed in place).
 POSITIONAL_COMMANDS = frozenset({16, 17, 18, 19, 21, 22, 31, 82})
 
@@ -268,7 +272,9 @@ class SimVehicle:
             base |= MAV_MODE_FLAG_GUIDED_ENABLED
         mav_type = MAV_TYPE_QUADROTOR if self.kind == "uav" else MAV_TYPE_GROUND_ROVER
         state = MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
-        return self.d.MAVLink_heartbeat_message(mav_type, MAV_AUTOPILOT_GENERIC, base, 0, state, 3)
+        main, sub = PX4_AUTO_MISSION if self.mission_running else PX4_AUTO_LOITER
+        custom = (int(main) << 16) | (int(sub) << 24)
+        return self.d.MAVLink_heartbeat_message(mav_type, MAV_AUTOPILOT_GENERIC, base, custom, state, 3)
 
     def sys_status(self) -> Any:
         sensors = 0x1 | 0x2 | 0x20 | 0x8000  # gyro, accel, GPS, motor outputs
@@ -491,9 +497,12 @@ class SimVehicle:
         if cmd == MAV_CMD_MISSION_START:
             return self._mission_start(msg, int(p[0]) if math.isfinite(p[0]) else 0, ack)
         if cmd == MAV_CMD_DO_SET_MODE:
-            # Base mode AUTO = fly the mission; anything else = hold (guided).
-            if int(p[0]) & MAV_MODE_FLAG_AUTO_ENABLED:
-                return self._mission_start(msg, self.mission.current_seq, ack)
+            # Base mode AUTO, or PX4's custom AUTO/MISSION (what MAVSDK sends to a
+            # generic autopilot), = fly the mission; any other mode = hold.
+            base = int(p[0]) if math.isfinite(p[0]) else 0
+            px4_mission = bool(base & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) and (p[1], p[2]) == PX4_AUTO_MISSION
+            if base & MAV_MODE_FLAG_AUTO_ENABLED or px4_mission:
+                return self._mission_start(msg, 0 if self.mission_finished else self.mission.current_seq, ack)
             self.mission_running = False
             return ack(MAV_RESULT_ACCEPTED)
         if cmd == MAV_CMD_DO_SET_MISSION_CURRENT:
