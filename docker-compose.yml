@@ -3,6 +3,7 @@
 #
 # The default scenario (configs/terrain32.yaml, milp1, B = 27 cells) across containers: one
 # service per agent process and one Zenoh router; every bus process is a client of the router.
+# A service shares its vehicle's network namespace (network_mode), so their MAVLink link is loopback.
 #   docker compose up --build --abort-on-container-failure
 # The run is over when `clock` has exited (result.json and wire.mcap in ./out/compose/);
 # then `docker compose down` stops the router. FLYSEND_SIGNING_KEY is passed through from
@@ -28,7 +29,7 @@ services:
   uav:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, sitl, uav, --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:uav:14540', --lockstep]
+    command: [flysend, sitl, uav, --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14540', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
@@ -37,7 +38,7 @@ services:
   ugv1:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, sitl, ugv, --seeker, '1', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:ugv1:14541', --lockstep]
+    command: [flysend, sitl, ugv, --seeker, '1', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14541', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
@@ -46,7 +47,7 @@ services:
   ugv2:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, sitl, ugv, --seeker, '2', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:ugv2:14542', --lockstep]
+    command: [flysend, sitl, ugv, --seeker, '2', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14542', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
@@ -55,7 +56,7 @@ services:
   ugv3:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, sitl, ugv, --seeker, '3', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:ugv3:14543', --lockstep]
+    command: [flysend, sitl, ugv, --seeker, '3', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14543', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
@@ -64,40 +65,44 @@ services:
   supporter:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, service, supporter, --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:uav:14540', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
+    command: [flysend, service, supporter, --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14540', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
     depends_on: [zenoh, clock, uav]
+    network_mode: service:uav
   seeker1:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, service, seeker, --seeker, '1', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:ugv1:14541', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
+    command: [flysend, service, seeker, --seeker, '1', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14541', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
     depends_on: [zenoh, clock, ugv1]
+    network_mode: service:ugv1
   seeker2:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, service, seeker, --seeker, '2', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:ugv2:14542', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
+    command: [flysend, service, seeker, --seeker, '2', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14542', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
     depends_on: [zenoh, clock, ugv2]
+    network_mode: service:ugv2
   seeker3:
     image: flysend:0.1.0
     build: {context: ., dockerfile: docker/Dockerfile}
-    command: [flysend, service, seeker, --seeker, '3', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:ugv3:14543', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
+    command: [flysend, service, seeker, --seeker, '3', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14543', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
     depends_on: [zenoh, clock, ugv3]
+    network_mode: service:ugv3

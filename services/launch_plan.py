@@ -11,7 +11,11 @@ endpoints:
   reaches its vehicle on a free loopback UDP port.
 * ``compose`` (``docker-compose.yml``): every bus process is a client of the
   ``zenoh`` router service (``tcp/zenoh:7447``); each vehicle runs in its own
-  container and is reached by its service name on a fixed well-known port.
+  container on a fixed well-known port, and the service that commands it joins
+  that container's network namespace (``network_mode: service:<vehicle>``, a
+  companion computer beside its autopilot), so the link is loopback there too:
+  ``flysend sitl`` and the MAVLink link take IP addresses only and refuse
+  non-loopback ones unless told otherwise.
 
 Structurally: :func:`_build` makes every spec from the scenario and an
 :class:`Endpoints` object, the only thing the two topologies choose.
@@ -67,7 +71,8 @@ class ProcessSpec:
     (on top of the launcher's environment); ``passthrough`` names variables
     inherited from the launcher's environment when set (never written anywhere);
     ``ready`` is a regex the process prints on stdout when its dependants may
-    start; ``depends_on`` names the processes that must be up first.
+    start; ``depends_on`` names the processes that must be up first; ``vehicle``
+    names the vehicle process a service commands.
     """
 
     name: str
@@ -76,6 +81,7 @@ class ProcessSpec:
     ready: str | None = None
     depends_on: tuple[str, ...] = ()
     passthrough: tuple[str, ...] = ()
+    vehicle: str | None = None
 
 
 @dataclass(frozen=True)
@@ -133,12 +139,12 @@ def local_endpoints(vehicles: Sequence[str], *, bus_port: int | None = None,
 
 
 def compose_endpoints(vehicles: Sequence[str]) -> Endpoints:
-    """Clients of the ``zenoh`` router service; vehicles by service name on well-known ports."""
+    """Clients of the ``zenoh`` router service; vehicles on well-known ports, loopback in their namespace."""
     client = ("--zenoh-mode", "client", "--zenoh-connect", f"tcp/{COMPOSE_ROUTER_SERVICE}:{DEFAULT_ROUTER_PORT}")
     return Endpoints(
         bus_server=client,
         bus_member=client,
-        vehicles={v: (v, COMPOSE_VEHICLE_PORT_BASE + (0 if v == "uav" else int(v[3:]))) for v in vehicles},
+        vehicles={v: ("127.0.0.1", COMPOSE_VEHICLE_PORT_BASE + (0 if v == "uav" else int(v[3:]))) for v in vehicles},
     )
 
 
@@ -168,8 +174,9 @@ def _build(args: argparse.Namespace, n_seekers: int, ep: Endpoints) -> list[Proc
     scen_vehicle = scenario_argv(args, framework=False)
     common = ["--run-id", run_id]
 
-    def spec(name: str, argv: list[str], *, ready: str | None = None, depends_on=()) -> ProcessSpec:
-        return ProcessSpec(name, ["flysend", *argv], dict(BASE_ENV), ready, tuple(depends_on), PASSTHROUGH_ENV)
+    def spec(name: str, argv: list[str], *, ready: str | None = None, vehicle: str | None = None) -> ProcessSpec:
+        depends_on = ("clock", vehicle) if vehicle else ()
+        return ProcessSpec(name, ["flysend", *argv], dict(BASE_ENV), ready, depends_on, PASSTHROUGH_ENV, vehicle)
 
     specs = [spec("clock", ["service", "clock", *scen, *common, "--out", str(args.out), *ep.bus_args("clock")],
                   ready=READY)]
@@ -179,11 +186,11 @@ def _build(args: argparse.Namespace, n_seekers: int, ep: Endpoints) -> list[Proc
         specs.append(spec(v, [*kind, *scen_vehicle, *ep.vehicle_link(v), "--lockstep"], ready=READY))
     if "uav" in vehicles:
         specs.append(spec("supporter", ["service", "supporter", *scen, *common, *ep.service_link("uav"),
-                                        *ep.bus_args("supporter")], depends_on=("clock", "uav")))
+                                        *ep.bus_args("supporter")], vehicle="uav"))
     for k in range(1, n_seekers + 1):
         specs.append(spec(f"seeker{k}", ["service", "seeker", "--seeker", str(k), *scen, *common,
                                          *ep.service_link(f"ugv{k}"), *ep.bus_args(f"seeker{k}")],
-                          depends_on=("clock", f"ugv{k}")))
+                          vehicle=f"ugv{k}"))
     return specs
 
 
@@ -219,6 +226,7 @@ COMPOSE_HEADER = """\
 #
 # The default scenario ({config}, {framework}, B = {budget} cells) across containers: one
 # service per agent process and one Zenoh router; every bus process is a client of the router.
+# A service shares its vehicle's network namespace (network_mode), so their MAVLink link is loopback.
 #   docker compose up --build --abort-on-container-failure
 # The run is over when `clock` has exited (result.json and wire.mcap in ./{out}/);
 # then `docker compose down` stops the router. FLYSEND_SIGNING_KEY is passed through from
@@ -253,6 +261,8 @@ def compose_document(specs: Sequence[ProcessSpec]) -> dict:
         }
         if deps:
             svc["depends_on"] = deps
+        if s.vehicle is not None:
+            svc["network_mode"] = f"service:{s.vehicle}"
         services[s.name] = svc
     return {"name": "flysend", "services": services}
 

@@ -81,16 +81,26 @@ def test_every_agent_runs_exactly_its_planned_process(doc, specs):
             assert s.argv[s.argv.index("--framework") + 1] == "milp1"
 
 
-def test_endpoints_name_compose_services(doc, specs):
-    names = set(doc["services"])
+def test_endpoints_in_compose(doc, specs):
+    services = doc["services"]
+    links = {}
     for s in specs:
         for flag, arg in zip(s.argv, s.argv[1:]):
             if flag == "--zenoh-connect":
                 assert arg == f"tcp/{lp.COMPOSE_ROUTER_SERVICE}:7447"
             if flag in ("--vehicle", "--link"):
                 scheme, host, port = arg.split(":")
-                assert host in names and 14540 <= int(port) < 14540 + 10
+                # loopback: a service joins its vehicle's network namespace
+                assert host == "127.0.0.1" and 14540 <= int(port) < 14540 + 10
+                links[s.name] = int(port)
         assert "--zenoh-listen" not in s.argv  # clients only: the router listens
+    for s in specs:
+        if s.vehicle is not None:
+            assert services[s.name]["network_mode"] == f"service:{s.vehicle}"
+            assert links[s.name] == links[s.vehicle]
+        else:
+            assert "network_mode" not in services[s.name]
+    assert len({links[v] for v in links if v.startswith(("uav", "ugv"))}) == 4
 
 
 def test_router_and_image(doc):

@@ -156,14 +156,15 @@ def test_plan_properties(s):
             assert a.vehicle.startswith("udpout:") and links[veh].startswith("udpin:")
             assert a.vehicle.split(":", 1)[1] == links[veh].split(":", 1)[1]
             host = links[veh].split(":")[1]
-            assert host == ("127.0.0.1" if topology == "local" else veh)
-            assert by_name[svc].depends_on == ("clock", veh)
+            assert host == "127.0.0.1"  # compose: the service lives in its vehicle's network namespace
+            assert by_name[svc].depends_on == ("clock", veh) and by_name[svc].vehicle == veh
         ports = [int(u.rsplit(":", 1)[1]) for u in links.values()]
         assert len(set(ports)) == len(ports)
     # the two topologies differ only in their endpoint arguments
     for a_spec, b_spec in zip(local, compose, strict=True):
         assert a_spec.name == b_spec.name and a_spec.env == b_spec.env and a_spec.ready == b_spec.ready
         assert a_spec.depends_on == b_spec.depends_on and a_spec.passthrough == b_spec.passthrough
+        assert a_spec.vehicle == b_spec.vehicle
         assert strip_endpoints(a_spec.argv) == strip_endpoints(b_spec.argv)
 
 
@@ -176,11 +177,11 @@ def test_default_scenario_by_hand():
     zc = ["--zenoh-mode", "client", "--zenoh-connect", "tcp/zenoh:7447"]
     assert by["clock"] == ["flysend", "service", "clock", *scen, "--run-id", "run", "--out", "out/compose", *zc]
     assert by["seeker2"] == ["flysend", "service", "seeker", "--seeker", "2", *scen, "--run-id", "run",
-                             "--vehicle", "udpout:ugv2:14542", *zc]
+                             "--vehicle", "udpout:127.0.0.1:14542", *zc]
     assert by["ugv2"] == ["flysend", "sitl", "ugv", "--seeker", "2", "--config", "configs/terrain32.yaml",
-                          "--budget-cells", "27", "--link", "udpin:ugv2:14542", "--lockstep"]
-    assert by["supporter"][-6:] == ["--vehicle", "udpout:uav:14540", *zc]
-    assert by["uav"][-3:] == ["--link", "udpin:uav:14540", "--lockstep"]
+                          "--budget-cells", "27", "--link", "udpin:127.0.0.1:14542", "--lockstep"]
+    assert by["supporter"][-6:] == ["--vehicle", "udpout:127.0.0.1:14540", *zc]
+    assert by["uav"][-3:] == ["--link", "udpin:127.0.0.1:14540", "--lockstep"]
 
 
 def test_local_endpoints_by_hand():
