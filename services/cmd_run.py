@@ -39,7 +39,7 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
 
 def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     """(scenario, team, budget_cells) from the shared arguments."""
-    sc = load_config(args.config, args.map)
+    sc = load_config(args.config, args.map, validate_team=args.trial is None)
     b0 = scenario_b0(sc)
     if args.budget_bits is not None:
         budget = args.budget_bits // b0

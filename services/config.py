@@ -146,7 +146,8 @@ def check_team(team: Team, occ: np.ndarray, phi_obs: int) -> None:
                                   f"(occupancy {o} > phi_obs {phi_obs})")
 
 
-def load_config(path: str | Path, map_override: str | Path | None = None) -> Scenario:
+def load_config(path: str | Path, map_override: str | Path | None = None, *, validate_team: bool = True) -> Scenario:
+    """Load and validate a scenario config; ``validate_team=False`` when a --trial team replaces it."""
     from sim_vehicles.mapio import load_map
 
     path = Path(path)
@@ -202,7 +203,8 @@ def load_config(path: str | Path, map_override: str | Path | None = None) -> Sce
             raise ConfigError("team: missing (supporter and seekers, 1-indexed)")
         sup, seekers = parse_team(data["team"])
         team = Team((sup[0] - 1, sup[1] - 1), [((s[0] - 1, s[1] - 1), (g[0] - 1, g[1] - 1)) for s, g in seekers])
-        check_team(team, occ, params.phi_obs)
+        if validate_team:
+            check_team(team, occ, params.phi_obs)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     name = data.get("name") or path.stem
