@@ -7,7 +7,8 @@ endpoints:
 
 * ``local`` (``flysend launch``): every bus process is a Zenoh peer with
   gossip on (multicast scouting is always off), the clock listens on
-  ``tcp/127.0.0.1:<free port>`` and the others connect to it; each service
+  ``tcp/127.0.0.1:<free port>`` and the others connect to it (and listen on
+  ``tcp/127.0.0.1:0``, so that gossip can connect them to each other); each service
   reaches its vehicle on a free loopback UDP port.
 * ``compose`` (``docker-compose.yml``): every bus process is a client of the
   ``zenoh`` router service (``tcp/zenoh:7447``); each vehicle runs in its own
@@ -125,7 +126,7 @@ def _free_udp_ports(n: int) -> list[int]:
 
 def local_endpoints(vehicles: Sequence[str], *, bus_port: int | None = None,
                     udp_ports: Sequence[int] | None = None) -> Endpoints:
-    """Loopback peers with gossip, the clock listening; free ports unless given."""
+    """Loopback peers with gossip, the clock listening, the others connecting to it; free ports unless given."""
     port = free_tcp_port() if bus_port is None else bus_port
     udp = list(udp_ports) if udp_ports is not None else _free_udp_ports(len(vehicles))
     if len(udp) != len(vehicles):
@@ -133,7 +134,9 @@ def local_endpoints(vehicles: Sequence[str], *, bus_port: int | None = None,
     ep = tcp_endpoint(port)
     return Endpoints(
         bus_server=("--zenoh-mode", "peer", "--zenoh-listen", ep, "--zenoh-gossip"),
-        bus_member=("--zenoh-mode", "peer", "--zenoh-connect", ep, "--zenoh-gossip"),
+        # Members listen too (any free port): gossip can only mesh peers that have a locator.
+        bus_member=("--zenoh-mode", "peer", "--zenoh-listen", tcp_endpoint(0), "--zenoh-connect", ep,
+                    "--zenoh-gossip"),
         vehicles={v: ("127.0.0.1", p) for v, p in zip(vehicles, udp)},
     )
 

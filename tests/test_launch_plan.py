@@ -135,7 +135,7 @@ def test_plan_properties(s):
                         assert ep.listen[0].startswith("tcp/127.0.0.1:")
                         bus_ep = ep.listen[0]
                     else:
-                        assert ep.listen == () and ep.connect == (bus_ep,)
+                        assert ep.listen == ("tcp/127.0.0.1:0",) and ep.connect == (bus_ep,)
                 else:
                     assert ep.mode == "client" and ep.listen == () and ep.connect == ("tcp/zenoh:7447",)
             if words == ("service", "clock"):
@@ -189,8 +189,9 @@ def test_local_endpoints_by_hand():
     specs = plan(ns(), n_seekers=1, endpoints=ep)
     by = {s.name: s.argv for s in specs}
     assert by["clock"][-5:] == ["--zenoh-mode", "peer", "--zenoh-listen", "tcp/127.0.0.1:7000", "--zenoh-gossip"]
-    assert by["seeker1"][-7:] == ["--vehicle", "udpout:127.0.0.1:15001", "--zenoh-mode", "peer",
-                                  "--zenoh-connect", "tcp/127.0.0.1:7000", "--zenoh-gossip"]
+    assert by["seeker1"][-9:] == ["--vehicle", "udpout:127.0.0.1:15001", "--zenoh-mode", "peer",
+                                  "--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-connect", "tcp/127.0.0.1:7000",
+                                  "--zenoh-gossip"]
     assert by["uav"][-3:] == ["--link", "udpin:127.0.0.1:15000", "--lockstep"]
     with pytest.raises(ValueError, match="2 vehicles need 2 UDP ports"):
         local_endpoints(["uav", "ugv1"], udp_ports=[1])
