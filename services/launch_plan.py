@@ -299,8 +299,8 @@ def format_plan(specs: Sequence[ProcessSpec]) -> str:
 
     lines = []
     for s in specs:
-        env = " ".join(f"{k}={shlex.quote(v)}" for k, v in s.env.items())
-        lines.append(f"{s.name}: {env} {shlex.join(s.argv)}".replace("  ", " "))
+        words = [f"{k}={shlex.quote(v)}" for k, v in s.env.items()] + [shlex.join(s.argv)]
+        lines.append(f"{s.name}: " + " ".join(words))
     return "\n".join(lines)
 
 

@@ -286,3 +286,28 @@ def test_local_argv_uses_this_interpreter():
     assert lp._local_argv(["flysend", "service", "clock"]) == [sys.executable, "-m", "services.cli",
                                                                 "service", "clock"]
     assert lp._local_argv(["/bin/true", "x"]) == ["/bin/true", "x"]
+
+
+def test_real_launch_equals_in_process_run(tmp_path, capsys):
+    """Every real process (clock, uav, ugv1, supporter, seeker1) on loopback: same result as `flysend run`."""
+    from services.cmd_run import resolve_scenario, run_one
+
+    cfg = yaml.safe_load(Path(CONFIG).read_text())
+    cfg["map"] = str(ROOT / "configs" / "maps" / "terrain32.yaml")
+    cfg["team"]["seekers"] = cfg["team"]["seekers"][:1]
+    path = tmp_path / "one.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "launch"
+    a = parser().parse_args(["launch", "--config", str(path), "--framework", "milp1", "--budget-cells", "9",
+                             "--out", str(out), "--watchdog-s", "120"])
+    rc = lp.cmd_launch(a)
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert {p.stem for p in (out / "logs").iterdir()} == {"clock", "uav", "ugv1", "supporter", "seeker1"}
+    assert "[seeker1] " in text and "[uav] " in text and "| MILP₁" in text
+    sc, team, budget = resolve_scenario(a)
+    ref = run_one(sc, "milp1", budget, team, None, None).to_json()
+    got = json.loads((out / "result.json").read_text())
+    for key in ("seekers", "total_cost", "cells_sent", "bits_sent", "steps", "all_reached", "budget_cells"):
+        assert got[key] == ref[key], key
+    assert (out / "wire.mcap").stat().st_size > 0
