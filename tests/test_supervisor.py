@@ -213,6 +213,8 @@ LAUNCHER = textwrap.dedent("""\
     def spec(name, *opts):
         return ProcessSpec(name, [sys.executable, child, name, *opts], env, r"\\bready\\b")
     specs = [spec("clock"), spec("uav", "--grandchild"), spec("ugv1", "--ignore-term"), spec("seeker1")]
+    if sys.argv[5] == "stuck":  # uav never becomes ready: the launcher is still starting
+        specs[1] = spec("uav", "--grandchild", "--no-ready")
     with Supervisor(specs, sys.argv[3], grace_s=float(sys.argv[4])) as sup:
         print("launcher: all started", flush=True)
         sys.exit(sup.wait())
@@ -220,11 +222,12 @@ LAUNCHER = textwrap.dedent("""\
 
 
 class Launcher:
-    def __init__(self, tmp_path: Path, child_path: Path, token: str, grace_s: float = 1.0) -> None:
+    def __init__(self, tmp_path: Path, child_path: Path, token: str, grace_s: float = 1.0,
+                 mode: str = "normal") -> None:
         script = tmp_path / "launcher.py"
         script.write_text(LAUNCHER.format(root=str(ROOT)))
         self.proc = subprocess.Popen([sys.executable, str(script), str(child_path), token, str(tmp_path / "run"),
-                                      str(grace_s)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                      str(grace_s), mode], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -301,4 +304,14 @@ def test_sigkill_of_launcher_takes_children_along(launcher):
     for p in gpid:
         os.kill(p, signal.SIGKILL)
     wait_gone(gpid)
+    assert live_with_token(launcher.token) == []
+
+
+def test_sigint_while_starting_leaves_no_descendant(launcher):
+    lau = launcher(mode="stuck")
+    lau.wait_line("[uav] hello from uav")  # clock is up; the launcher waits for uav's readiness
+    lau.proc.send_signal(signal.SIGINT)
+    assert lau.proc.wait(timeout=20) == 130
+    assert "launcher got SIGINT: stopping" in lau.proc.stderr.read()
+    wait_gone(live_with_token(launcher.token))
     assert live_with_token(launcher.token) == []
