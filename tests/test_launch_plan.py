@@ -311,3 +311,15 @@ def test_real_launch_equals_in_process_run(tmp_path, capsys):
     for key in ("seekers", "total_cost", "cells_sent", "bits_sent", "steps", "all_reached", "budget_cells"):
         assert got[key] == ref[key], key
     assert (out / "wire.mcap").stat().st_size > 0
+
+
+@pytest.mark.parametrize("topology", ["local", "compose"])
+@pytest.mark.parametrize("framework", ["ui", "milp1"])
+def test_real_commands_accept_the_plan(topology, framework):
+    """The plan parses with the real `flysend service` / `flysend sitl` definitions too."""
+    from services.cli import build_parser
+
+    p = build_parser()
+    for spec in plan(ns(framework=framework, trial=2, budget_bits=170), topology=topology):
+        a = p.parse_args(spec.argv[1:])
+        assert a.config == CONFIG and a.trial == 2 and a.budget_bits == 170
