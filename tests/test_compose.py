@@ -150,8 +150,11 @@ def run_compose(*args: str, file: Path = COMPOSE_FILE, env_extra: dict | None = 
     env = {k: v for k, v in os.environ.items() if k != ENV_VAR and not k.startswith("COMPOSE_")}
     env.update(env_extra or {})
     # the bundled binary itself: compose-go's Python wrapper always exits 0
-    return subprocess.run([str(binary), "-f", str(file), *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=60)
+    try:
+        return subprocess.run([str(binary), "-f", str(file), *args], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=60)
+    except OSError as exc:  # compose-go bundles one linux/x86-64 binary
+        pytest.skip(f"the Compose v2 binary {binary} does not run here: {exc}")
 
 
 def test_compose_v2_validates_the_file():
