@@ -321,7 +321,15 @@ class ClockService:
     """The lockstep clock and recorder: ticks, wire log, and result.json from the agents' reports."""
 
     def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
-                 wire_log: bool = True, signing=None) -> None:
+                 wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None) -> None:
+        """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
+        free-running for hardware in the loop — tick k is due at t0 + k / rate on the
+        wall clock ``now`` (passed in), and the step jitter is reported."""
+        self.rate_hz = rate_hz
+        self._now = now
+        self._sleep = sleep
+        self.tick_times: list[float] = []
+        self.overruns = 0
         self.spec = spec
         self.bus = bus
         self.out = Path(out_dir) if out_dir is not None else None
@@ -361,10 +369,19 @@ class ClockService:
         self.bus.wait_for_subscribers(self.ep.tick_key, len(agents) + 1, self.timeout_s)
         max_steps = spec.sc.max_steps
         step = 0
+        t0 = self._now() if self.rate_hz else 0.0
         try:
             for step in range(max_steps + 1):
                 if step == max_steps:
                     break
+                if self.rate_hz:
+                    due = t0 + step / self.rate_hz
+                    now = self._now()
+                    if now < due:
+                        self._sleep(due - now)
+                    elif step and now - due > 0.5 / self.rate_hz:
+                        self.overruns += 1  # the previous step took longer than its period
+                    self.tick_times.append(self._now() - due)
                 self.ep.tick(step)
                 out = self._wait_done(step, agents)
                 self._record(step)
@@ -427,4 +444,12 @@ class ClockService:
         res.extra["max_bits_per_period"] = sup["max_bits_per_period"] if sup else 0
         res.extra["budget_refused"] = sup["budget_refused"] if sup else 0
         res.extra["processes"] = True
+        if self.rate_hz:
+            lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]
+            res.extra["timing"] = {
+                "rate_hz": self.rate_hz, "ticks": len(self.tick_times), "overruns": self.overruns,
+                "jitter_ms_mean": round(sum(lat) / len(lat), 3),
+                "jitter_ms_p99": round(lat[min(len(lat) - 1, int(0.99 * len(lat)))], 3),
+                "jitter_ms_max": round(lat[-1], 3),
+            }
         return res

@@ -98,14 +98,20 @@ def cmd_clock(args: argparse.Namespace) -> int:
     _install_signal_handlers()
     spec = _spec(args)
     with _bus(args) as bus:
+        import time
+
         clock = ClockService(spec, bus, Path(args.out), timeout_s=args.timeout_s, wire_log=not args.no_wire_log,
-                             signing=_signing(args))
+                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep)
         print(f"clock ready: run {spec.run_id}, {len(spec.agents)} agent(s)", flush=True)
         try:
             res = clock.run()
         except ServiceError as exc:
             raise UserError(str(exc)) from None
     print(table1([(FRAMEWORK_LABELS[spec.framework], res)]), flush=True)
+    if "timing" in res.extra:
+        t = res.extra["timing"]
+        print(f"free-running at {t['rate_hz']} Hz: {t['ticks']} ticks, jitter mean {t['jitter_ms_mean']} ms, "
+              f"p99 {t['jitter_ms_p99']} ms, max {t['jitter_ms_max']} ms, {t['overruns']} overrun(s)", flush=True)
     print(f"result: {Path(args.out) / 'result.json'}", flush=True)
     return 0
 
@@ -185,6 +191,9 @@ def register(sub) -> None:
     add_common(c)
     c.add_argument("--out", required=True, help="output directory")
     c.add_argument("--no-wire-log", action="store_true", help="do not write wire.mcap")
+    c.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
+                   help="free-running: tick at HZ on the wall clock (hardware in the loop) and report step "
+                        "jitter; default: lockstep")
     c.set_defaults(func=cmd_clock)
 
     for name in ("supporter", "seeker"):
