@@ -70,7 +70,26 @@ def make_transport(sc: Scenario, framework: str, budget: int | None, team, run_i
     policy = FRAMEWORKS[framework][0]
     budget_bits = budget * codec.b0 if policy == "milp" else None
     return BusTransport(run_id, list(range(1, len(team.seekers) + 1)), codec, (sc.width, sc.height),
-                        budget_bits=budget_bits, period_steps=sc.params.T, on_reject=on_reject)
+                        budget_bits=budget_bits, period_steps=sc.params.T, on_reject=on_reject,
+                        signing=signing_config())
+
+
+def signing_config(key_file: str | None = None):
+    """MAVLink 2 signing for every bus link when a key is configured ($FLYSEND_SIGNING_KEY or a key file).
+
+    The signing timestamp follows a counter, not the wall clock: runs stay
+    reproducible, and each link's timestamps still only grow.
+    """
+    import itertools
+    import os
+
+    from protocol.signing import SigningConfig, load_signing_key
+
+    key = load_signing_key(os.environ, key_file)
+    if key is None:
+        return None
+    ticks = itertools.count(1)
+    return SigningConfig(key, 0, lambda: next(ticks))
 
 
 def run_metadata(sc: Scenario, framework: str, budget: int | None, trial, run_id: str) -> dict:

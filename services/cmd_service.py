@@ -40,21 +40,9 @@ def _bus(args: argparse.Namespace):
 
 
 def _signing(args: argparse.Namespace):
-    import os
+    from services.cmd_run import signing_config
 
-    from protocol.signing import SigningConfig, load_signing_key, timestamp_from_seconds
-
-    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
-    if key is None:
-        return None
-    # Lockstep runs sign with the simulated clock; the wall clock is never read here.
-    counter = {"t": 0}
-
-    def ts() -> int:
-        counter["t"] += 1
-        return timestamp_from_seconds(0) + counter["t"]
-
-    return SigningConfig(key, 0, ts)
+    return signing_config(getattr(args, "signing_key_file", None))
 
 
 def _link(args: argparse.Namespace, spec, agent: int):

@@ -112,3 +112,21 @@ def test_team_on_an_obstacle_is_a_user_error(capsys, tmp_path):
     assert exit_code(["run", "--config", str(cfg), "--framework", "ui", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "seeker 1 start (1, 1) is on an obstacle" in err and err.count("\n") == 1
+
+
+def test_signed_run_equals_unsigned_and_every_frame_is_signed(tmp_path, monkeypatch):
+    from protocol.codec import frame_info
+    from protocol.wirelog_read import read_log
+
+    args = ["run", "--config", "configs/maze30.yaml", "--framework", "milp1", "--budget-cells", "6"]
+    assert main(args + ["--out", str(tmp_path / "plain")]) == 0
+    monkeypatch.setenv("FLYSEND_SIGNING_KEY", "ab" * 32)
+    assert main(args + ["--out", str(tmp_path / "signed")]) == 0
+    plain = json.loads((tmp_path / "plain" / "result.json").read_text())
+    signed = json.loads((tmp_path / "signed" / "result.json").read_text())
+    for r in (plain, signed):
+        r.pop("wall_s"), r.pop("wire_bytes"), r.pop("wire_bytes_total")
+    assert plain == signed
+    frames = [r.data for r in read_log(tmp_path / "signed" / "wire.mcap").records if r.encoding == "mavlink2"]
+    assert frames and all(frame_info(f).signed for f in frames)
+    assert signed["rejections"] == {}
