@@ -13,7 +13,7 @@ import sys
 # module path -> its register() adds one or more sub-commands.
 COMMAND_MODULES = [
     "services.cmd_run",
-    "services.cmd_launch",
+    "services.launch_plan",
     "services.cmd_service",
     "sim_vehicles.sitl",
     "protocol.logcli",
