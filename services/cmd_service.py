@@ -80,8 +80,6 @@ def _install_signal_handlers() -> None:
 
 def cmd_clock(args: argparse.Namespace) -> int:
     from services.agents import ClockService, ServiceError
-    from services.tables import table1
-    from services.config import FRAMEWORK_LABELS
 
     _install_signal_handlers()
     spec = _spec(args)
@@ -95,7 +93,6 @@ def cmd_clock(args: argparse.Namespace) -> int:
             res = clock.run()
         except ServiceError as exc:
             raise UserError(str(exc)) from None
-    print(table1([(FRAMEWORK_LABELS[spec.framework], res)]), flush=True)
     if "timing" in res.extra:
         t = res.extra["timing"]
         print(f"free-running at {t['rate_hz']} Hz: {t['ticks']} ticks, jitter mean {t['jitter_ms_mean']} ms, "
