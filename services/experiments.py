@@ -284,6 +284,9 @@ def _worker_init() -> None:
     os.environ.update(BLAS_ENV)
     # The parent decides what Ctrl-C means; a worker killed mid-run would break the pool.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Import the code that makes results, then hash the files: the version then names the code this worker runs.
+    import services.cmd_run  # noqa: F401
+    code_version()
 
 
 # --- executors -----------------------------------------------------------------
@@ -390,6 +393,7 @@ class SweepResult:
     planned: int = 0
     ran: int = 0
     reused: int = 0
+    stored: int = 0             # new runs written to the store (ran minus failed)
     failed: int = 0
     unreached: int = 0
     interrupted: bool = False
@@ -464,11 +468,17 @@ def run_sweep(sc, out: str | Path, *, frameworks: Sequence[str], budgets: Sequen
 
     def on_done(spec: RunSpec, rec: dict) -> None:
         if rec.get("status") != "failed" and rec.get("code") != code:
+            # Made by other code (edited during the sweep, or a stale cluster worker): keep it under its own
+            # version's key, where a rerun with that code finds it, but it is not a result of this sweep's code.
+            other = run_key({**fp, "code": rec["code"]}, spec)
+            store.save(other, {**rec, "key": other})
             rec = {**rec, "status": "failed", "result": None,
-                   "error": f"worker code version {rec.get('code')} differs from {code}"}
+                   "error": f"made by code version {rec['code']}, not {code} (the code changed during the sweep; "
+                            "rerun to run it with one version)"}
         rec["key"] = keys[spec]
         if rec["status"] != "failed":
             store.save(keys[spec], rec)
+            res.stored += 1
         done[spec] = rec
         res.ran += 1
         if rec["status"] != "ok":
@@ -492,6 +502,7 @@ def run_sweep(sc, out: str | Path, *, frameworks: Sequence[str], budgets: Sequen
     res.failed = sum(r["status"] == "failed" for r in allrec)
     res.unreached = sum(r["status"] == "unreached" for r in allrec)
     if res.interrupted:
-        print(f"interrupted: kept {len(done)} finished runs in {store.dir} ({res.ran} new); "
-              f"rerun the same command to resume the other {len(specs) - len(done)}", file=log)
+        kept = res.reused + res.stored
+        print(f"interrupted: kept {kept} finished runs in {store.dir} ({res.stored} new); "
+              f"rerun the same command to run the other {len(specs) - kept}", file=log)
     return res

@@ -89,8 +89,12 @@ def read_summary_csv(path: str | Path) -> list[dict]:
                 else:
                     row[k] = v
             n = sum(1 for k in line if k.startswith("seeker") and k.endswith("_cost"))
-            row["seeker_costs"] = [row.pop(f"seeker{k}_cost") for k in range(1, n + 1)]
-            row["seeker_reached"] = [row.pop(f"seeker{k}_reached") for k in range(1, n + 1)]
+            costs = [row.pop(f"seeker{k}_cost") for k in range(1, n + 1)]
+            reached = [row.pop(f"seeker{k}_reached") for k in range(1, n + 1)]
+            while costs and costs[-1] is None:  # a run with fewer seekers (or none: failed)
+                costs.pop()
+                reached.pop()
+            row["seeker_costs"], row["seeker_reached"] = costs, reached
             out.append(row)
     return out
 
@@ -151,10 +155,27 @@ def _get(stats: Mapping, fw: str, budget: int | None = None) -> Stats | None:
 # --- trade-off figure (Figures 6-7) --------------------------------------------
 
 
+def tradeoff_points(stats: Mapping, index: int) -> dict:
+    """The points of one panel: x = mean total cost / UI's mean, y = mean data / FI_index's mean.
+
+    Returns ``{"milp": [(B, x, y), ...], "fi": (x, y) | None, "ui": (x, y) | None,
+    "x_normalised": bool, "y_normalised": bool}``; without UI (or FI) that axis is the raw mean.
+    """
+    ui, fi = _get(stats, "ui"), _get(stats, f"fi{index}")
+    xnorm = ui.cost[0] if ui and ui.cost[0] > 0 else None
+    ynorm = fi.data[0] if fi and fi.data[0] > 0 else None
+
+    def pt(s: Stats) -> tuple[float, float]:
+        return (s.cost[0] / xnorm if xnorm else s.cost[0], s.data[0] / ynorm if ynorm else s.data[0])
+
+    milp = [(b, *pt(stats[(f"milp{index}", b)])) for b in _budgets(stats, f"milp{index}")]
+    return {"milp": milp, "fi": pt(fi) if fi else None, "ui": pt(ui) if ui else None,
+            "x_normalised": xnorm is not None, "y_normalised": ynorm is not None}
+
+
 def draw_tradeoff(rows: Sequence[Mapping], path: str | Path, *, title: str = "") -> Path:
-    """x = mean total cost / UI's mean, y = mean data / FI's mean; one panel per supporter index."""
+    """Figures 6-7: one panel per supporter index (lawn-mower 0, utility-based 1), one green star per B."""
     stats = group_stats(rows)
-    ui = _get(stats, "ui")
     panels = [(i, name) for i, name in ((0, "lawn-mower (index 0)"), (1, "utility-based (index 1)"))
               if _get(stats, f"fi{i}") or _budgets(stats, f"milp{i}")]
     fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(5.2 * max(1, len(panels)), 4.4), squeeze=False)
@@ -162,27 +183,22 @@ def draw_tradeoff(rows: Sequence[Mapping], path: str | Path, *, title: str = "")
         axes[0][0].text(0.5, 0.5, "no FI or MILP runs to plot", ha="center", va="center")
         axes[0][0].set_axis_off()
     for ax, (i, name) in zip(axes[0], panels):
-        fi = _get(stats, f"fi{i}")
-        xnorm = ui.cost[0] if ui and ui.cost[0] > 0 else None
-        ynorm = fi.data[0] if fi and fi.data[0] > 0 else None
-        fx = (lambda c: c / xnorm) if xnorm else (lambda c: c)
-        fy = (lambda d: d / ynorm) if ynorm else (lambda d: d)
-        bs = _budgets(stats, f"milp{i}")
-        xs = [fx(stats[(f"milp{i}", b)].cost[0]) for b in bs]
-        ys = [fy(stats[(f"milp{i}", b)].data[0]) for b in bs]
+        pts = tradeoff_points(stats, i)
+        bs = [p[0] for p in pts["milp"]]
+        xs = [p[1] for p in pts["milp"]]
+        ys = [p[2] for p in pts["milp"]]
         ax.plot(xs, ys, color="green", linewidth=0.8, alpha=0.5)
         ax.scatter(xs, ys, marker="*", s=110, color="limegreen", edgecolor="darkgreen", zorder=3,
                    label=f"MILP{'₀₁'[i]} (B cells)")
         for x, y, b in zip(xs, ys, bs):
             ax.annotate(f"B={b}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
-        if fi:
-            ax.scatter([fx(fi.cost[0])], [fy(fi.data[0])], marker="s", s=60, color="tab:blue", zorder=3,
-                       label=LABELS[f"fi{i}"])
-        if ui:
-            ax.scatter([fx(ui.cost[0])], [fy(ui.data[0])], marker="o", s=60, color="tab:red", zorder=3,
-                       label="UI")
-        ax.set_xlabel("mean total navigation cost / UI's" if xnorm else "mean total navigation cost")
-        ax.set_ylabel(f"mean supporter data / {LABELS[f'fi{i}']}'s" if ynorm else "mean supporter data (cells)")
+        if pts["fi"]:
+            ax.scatter(*zip(pts["fi"]), marker="s", s=60, color="tab:blue", zorder=3, label=LABELS[f"fi{i}"])
+        if pts["ui"]:
+            ax.scatter(*zip(pts["ui"]), marker="o", s=60, color="tab:red", zorder=3, label="UI")
+        ax.set_xlabel("mean total navigation cost / UI's" if pts["x_normalised"] else "mean total navigation cost")
+        ax.set_ylabel(f"mean supporter data / {LABELS[f'fi{i}']}'s" if pts["y_normalised"]
+                      else "mean supporter data (cells)")
         ax.set_title(name, fontsize=10)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8, loc="best")
