@@ -1,0 +1,51 @@
+"""`flysend launch` (separate processes, Zenoh bus, SITL vehicles over MAVLink/UDP) equals `flysend run`.
+
+The guard of the architecture: the same algorithm code and the same frames, so a
+multi-process run gives the in-process run's numbers — costs, steps, cells,
+trajectories — for every framework.
+"""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.cli import build_parser
+from services.cmd_run import resolve_scenario, run_one
+from services.launch_plan import cmd_launch
+
+CASES = [
+    # the paper's Figure 8 team on terrain32
+    ("configs/terrain32.yaml", "ui", None),
+    ("configs/terrain32.yaml", "fi1", None),
+    ("configs/terrain32.yaml", "milp1", None),
+    # two random trials (the lawn-mower supporter on one, the maze on the other)
+    ("configs/terrain32.yaml", "milp0", 4),
+    ("configs/maze30.yaml", "milp1", 7),
+]
+COMPARED = ("seekers", "total_cost", "cells_sent", "bits_sent", "steps", "all_reached", "budget_cells",
+            "budget_bits", "b0_bits", "trial", "wire_bytes", "max_bits_per_period")
+
+
+@pytest.mark.parametrize("config,framework,trial", CASES)
+def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
+    argv = ["launch", "--config", config, "--framework", framework, "--budget-cells", "27",
+            "--out", str(tmp_path / "launch"), "--watchdog-s", "240"]
+    if trial is not None:
+        argv += ["--trial", str(trial)]
+    args = build_parser().parse_args(argv)
+    rc = cmd_launch(args)
+    out = capsys.readouterr().out
+    assert rc == 0, out[-3000:]
+    sc, team, budget = resolve_scenario(args)
+    ref = run_one(sc, framework, budget, team, trial, tmp_path / "run")
+    got = json.loads((tmp_path / "launch" / "result.json").read_text())
+    want = json.loads((tmp_path / "run" / "result.json").read_text())
+    for key in COMPARED:
+        assert got.get(key) == want.get(key), key
+    # trajectories too, cell for cell (arrays.npz)
+    from services.results import load_run
+
+    lr = load_run(tmp_path / "launch")
+    assert [s.trajectory for s in lr.seekers] == [s.trajectory for s in ref.seekers]
+    assert lr.supporter_trajectory == ref.supporter_trajectory or framework == "ui"
