@@ -117,8 +117,10 @@ class StepDone:
 class CellsAck:
     """A seeker acknowledges :class:`MapCells` messages by ``seq`` (modulo 2**16).
 
-    Every seq up to and including ``seq`` is acknowledged (cumulative), and
-    ``seq + 1 + i`` for each bit ``i`` set in the 32-bit ``bitmap``.
+    ``seq`` is the newest message received, and ``seq - 1 - i`` (modulo 2**16)
+    also arrived for each bit ``i`` set in the 32-bit ``bitmap``. A window
+    backwards, not a cumulative ack: resent cells travel in new messages, so a
+    lost seq is never filled in and a cumulative ack would stall at it.
     """
 
     seeker: int

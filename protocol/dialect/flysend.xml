@@ -84,10 +84,10 @@
       <field type="uint8_t" name="status" enum="FLYSEND_STEP_STATUS">The agent's state.</field>
     </message>
     <message id="54005" name="FLYSEND_CELLS_ACK">
-      <description>A seeker acknowledges FLYSEND_MAP_CELLS messages: every seq up to and including SEQ (cumulative, modulo 2^16), and seq + 1 + i for each bit i set in BITMAP.</description>
+      <description>A seeker acknowledges FLYSEND_MAP_CELLS messages (with cells) it received: SEQ, the newest one, and seq - 1 - i (modulo 2^16) for each bit i set in BITMAP, a window over the 32 before it. Resent cells travel in new messages, so a lost seq is never filled in and a cumulative ack would stall at it.</description>
       <field type="uint8_t" name="seeker">Acknowledging seeker id.</field>
-      <field type="uint16_t" name="seq">Cumulative acknowledged seq.</field>
-      <field type="uint32_t" name="bitmap">Bit i set: seq + 1 + i also received.</field>
+      <field type="uint16_t" name="seq">Newest received seq.</field>
+      <field type="uint32_t" name="bitmap">Bit i set: seq - 1 - i also received.</field>
     </message>
   </messages>
 </mavlink>

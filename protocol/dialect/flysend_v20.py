@@ -6787,9 +6787,11 @@ setattr(MAVLink_flysend_step_done_message, "name", mavlink_msg_deprecated_name_p
 
 class MAVLink_flysend_cells_ack_message(MAVLink_message):
     """
-    A seeker acknowledges FLYSEND_MAP_CELLS messages: every seq up to
-    and including SEQ (cumulative, modulo 2^16), and seq + 1 + i for
-    each bit i set in BITMAP.
+    A seeker acknowledges FLYSEND_MAP_CELLS messages (with cells) it
+    received: SEQ, the newest one, and seq - 1 - i (modulo 2^16) for
+    each bit i set in BITMAP, a window over the 32 before it. Resent
+    cells travel in new messages, so a lost seq is never filled in and
+    a cumulative ack would stall at it.
     """
 
     id = MAVLINK_MSG_ID_FLYSEND_CELLS_ACK
@@ -17678,26 +17680,30 @@ class MAVLink(object):
 
     def flysend_cells_ack_encode(self, seeker: int, seq: int, bitmap: int) -> MAVLink_flysend_cells_ack_message:
         """
-        A seeker acknowledges FLYSEND_MAP_CELLS messages: every seq up to and
-        including SEQ (cumulative, modulo 2^16), and seq + 1 + i for
-        each bit i set in BITMAP.
+        A seeker acknowledges FLYSEND_MAP_CELLS messages (with cells) it
+        received: SEQ, the newest one, and seq - 1 - i (modulo 2^16)
+        for each bit i set in BITMAP, a window over the 32 before it.
+        Resent cells travel in new messages, so a lost seq is never
+        filled in and a cumulative ack would stall at it.
 
         seeker                    : Acknowledging seeker id. (type:uint8_t)
-        seq                       : Cumulative acknowledged seq. (type:uint16_t)
-        bitmap                    : Bit i set: seq + 1 + i also received. (type:uint32_t)
+        seq                       : Newest received seq. (type:uint16_t)
+        bitmap                    : Bit i set: seq - 1 - i also received. (type:uint32_t)
 
         """
         return MAVLink_flysend_cells_ack_message(seeker, seq, bitmap)
 
     def flysend_cells_ack_send(self, seeker: int, seq: int, bitmap: int, force_mavlink1: bool = False) -> None:
         """
-        A seeker acknowledges FLYSEND_MAP_CELLS messages: every seq up to and
-        including SEQ (cumulative, modulo 2^16), and seq + 1 + i for
-        each bit i set in BITMAP.
+        A seeker acknowledges FLYSEND_MAP_CELLS messages (with cells) it
+        received: SEQ, the newest one, and seq - 1 - i (modulo 2^16)
+        for each bit i set in BITMAP, a window over the 32 before it.
+        Resent cells travel in new messages, so a lost seq is never
+        filled in and a cumulative ack would stall at it.
 
         seeker                    : Acknowledging seeker id. (type:uint8_t)
-        seq                       : Cumulative acknowledged seq. (type:uint16_t)
-        bitmap                    : Bit i set: seq + 1 + i also received. (type:uint32_t)
+        seq                       : Newest received seq. (type:uint16_t)
+        bitmap                    : Bit i set: seq - 1 - i also received. (type:uint32_t)
 
         """
         self.send(self.flysend_cells_ack_encode(seeker, seq, bitmap), force_mavlink1=force_mavlink1)
