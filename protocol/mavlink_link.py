@@ -217,7 +217,8 @@ class MavlinkCompanion(VehicleLink):
             now = self.clock()
             if now >= deadline:
                 raise VehicleLinkError(f"vehicle sysid {self.sysid}: no {what} within {limit:g} s")
-            if now - self._last_hb_sent >= 1.0:
+            # A synchronous (in-process) vehicle needs no keep-alive, and its frames stay deterministic.
+            if not self.transport.synchronous and now - self._last_hb_sent >= 1.0:
                 self._heartbeat()
             for m in self._mission.poll(now):
                 self._send(m)

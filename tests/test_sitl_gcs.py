@@ -303,3 +303,47 @@ def test_mavsdk_uploads_downloads_and_completes_the_mission(sitl, frame):
     assert out["progress"][-1] == [len(cells), len(cells)]
     currents = [c for c, _ in out["progress"]]
     assert currents == sorted(currents)
+
+
+# -- the command line -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["uav", "--link", "udpin:0.0.0.0:14550"], "0.0.0.0 is not a loopback address"),
+    (["uav", "--link", "udpin:10.1.2.3:14550", "--allow-any-interface", "--link", "tcp:1:2"],
+     "expected udpin:HOST:PORT or udpout:HOST:PORT"),
+    (["uav", "--link", "udpout:127.0.0.1:0"], "port 0 is out of range"),
+    (["ugv", "--link", "udpin:127.0.0.1:0"], "--seeker: required for a ugv (1..3)"),
+    (["ugv", "--seeker", "4", "--link", "udpin:127.0.0.1:0"], "--seeker: 4 is not a seeker"),
+    (["uav", "--seeker", "1", "--link", "udpin:127.0.0.1:0"], "--seeker: only for a ugv"),
+    (["uav", "--home", "91,0", "--link", "udpin:127.0.0.1:0"], "home_lat_deg"),
+    (["uav", "--home", "north", "--link", "udpin:127.0.0.1:0"], "--home: expected LAT,LON[,ALT]"),
+])
+def test_sitl_user_errors_are_one_line(argv, message, capsys):
+    from sim_vehicles.sitl import main
+
+    assert main([*argv, "--config", str(CONFIG)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith("flysend: error:")
+
+
+@pytest.mark.parametrize("trial", [None, 0, 5])
+def test_sitl_start_cells_come_from_the_team(trial):
+    import argparse
+
+    from services.cli import OneLineParser
+    from services.config import trial_team
+    from sim_vehicles.sitl import build_vehicle, register
+
+    parser = OneLineParser(prog="flysend")
+    register(parser.add_subparsers(dest="command"))
+    sc = load_config(CONFIG)
+    team = sc.team if trial is None else trial_team(sc, trial)
+    extra = [] if trial is None else ["--trial", str(trial)]
+    for kind, seeker, start, n in [("uav", None, team.supporter, sc.params.n_h),
+                                   ("ugv", 2, team.seekers[1][0], sc.params.n_s)]:
+        argv = ["sitl", kind, "--config", str(CONFIG), "--link", "udpin:127.0.0.1:0", *extra]
+        args: argparse.Namespace = parser.parse_args(argv + ([] if seeker is None else ["--seeker", str(seeker)]))
+        v = build_vehicle(args)
+        assert (v.kind, v.pos, v.n_sense) == (kind, tuple(start), n)
+        assert (v.sysid, v.agent) == ((1, 0) if kind == "uav" else (3, 2))

@@ -111,12 +111,12 @@ class Harness:
         return self.world.sense(self.agent, step, pos, self.n)
 
 
-def _make(kind_of_link: str, scenario, request, kind: str) -> Harness:
+def _make(kind_of_link: str, scenario, request, kind: str, clock=None) -> Harness:
     frames: list = []
     tap = lambda d, f: frames.append((d, bytes(f)))  # noqa: E731
     vehicle = _vehicle(scenario, kind)
     if kind_of_link == "inprocess":
-        link = InProcessVehicleLink(vehicle, tap=tap)
+        link = InProcessVehicleLink(vehicle, tap=tap, **({} if clock is None else {"clock": clock}))
     else:
         url = request.getfixturevalue("sitl")[kind].replace("udpin", "udpout")
         link = MavlinkVehicleLink(url, sysid=vehicle.sysid, cell_frame=vehicle.frame, agent=vehicle.agent,
@@ -267,3 +267,16 @@ def test_timeout_raises_vehicle_link_error(scenario):
     link = MavlinkVehicleLink("udpout:127.0.0.1:9", sysid=1, cell_frame=scenario[2], timeout_s=0.3, retry_s=0.1)
     with link, pytest.raises(VehicleLinkError, match="no HEARTBEAT"):
         link.connect(timeout_s=0.3)
+
+
+@pytest.mark.parametrize("kind", ["uav", "ugv"])
+def test_in_process_frames_are_the_same_bytes_every_run(scenario, request, kind):
+    runs = []
+    for _ in range(2):
+        ticks = iter(range(10**6))
+        h = _make("inprocess", scenario, request, kind, clock=lambda: next(ticks) * 0.01)  # a virtual clock
+        _scripted(h.link, kind, seed=5, steps=8)
+        runs.append(list(h.frames))
+    assert runs[0] == runs[1]
+    assert {d for d, _ in runs[0]} == {"in", "out"}
+    assert all(f[0] == 0xFD for _, f in runs[0])  # MAVLink 2 only
