@@ -60,11 +60,15 @@ def scenario(tmp_path_factory):
     return d / "contract.cfg.yaml", sc, scenario_cell_frame(sc)
 
 
-def _start_sitl(config: Path, *args: str) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", *args, "--config", str(config),
+def _spawn_sitl(config: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", *args, "--config", str(config),
                              "--link", "udpin:127.0.0.1:0", "--lockstep"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def _ready(proc: subprocess.Popen, args) -> tuple[subprocess.Popen, str]:
+    """Wait for the sitl's ready line (stdout, no sleeping); its udpin URL."""
     ready, _, _ = select.select([proc.stdout], [], [], 30)
     line = proc.stdout.readline() if ready else ""
     if " ready on " not in line:
@@ -76,15 +80,14 @@ def _start_sitl(config: Path, *args: str) -> tuple[subprocess.Popen, str]:
 @pytest.fixture(scope="module")
 def sitl(scenario):
     config = scenario[0]
-    procs = {}
+    spawned = {"uav": _spawn_sitl(config, "uav"), "ugv": _spawn_sitl(config, "ugv", "--seeker", "1")}
     try:
-        procs["uav"] = _start_sitl(config, "uav")
-        procs["ugv"] = _start_sitl(config, "ugv", "--seeker", "1")
-        yield {k: url for k, (_, url) in procs.items()}
+        # Both start at once; each is ready when it prints its line.
+        yield {kind: _ready(proc, kind)[1] for kind, proc in spawned.items()}
     finally:
-        for proc, _ in procs.values():
+        for proc in spawned.values():
             proc.terminate()
-        for proc, _ in procs.values():
+        for proc in spawned.values():
             out, _ = proc.communicate(timeout=10)
             assert proc.returncode == 0 and "stopped" in out
 
