@@ -18,6 +18,7 @@ import json
 import math
 import os
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -240,8 +241,9 @@ def test_scripted_gcs_ugv_refuses_and_says_so(frame):
         assert txt.severity == 4 and f"({x + 2}, {y + 2})" in txt.text and "neighbour" in txt.text
         gcs.close()
     finally:
-        proc.terminate()
-        proc.communicate(timeout=10)
+        proc.send_signal(signal.SIGINT)  # Ctrl-C: a clean stop too
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0 and "ugv sysid 2 stopped" in out, err
 
 
 # -- MAVSDK ----------------------------------------------------------------------------
