@@ -189,6 +189,12 @@ class SimVehicle:
         self.steps_per_s = rate_hz * speedup
         self.altitude_m = altitude_m
         self.phi_max = phi_max
+        # Read-only parameters: enough for a GCS's parameter download to finish.
+        self._params = [
+            _Param("SYSID_THISMAV", float(sysid), 6),      # MAV_PARAM_TYPE_INT32
+            _Param("FLYSEND_N_SENSE", float(n_sense), 6),
+            _Param("FLYSEND_CELL_M", float(cell_frame.resolution_m), 9),  # REAL32
+        ]
         self._init_state()
 
     def _init_state(self) -> None:
@@ -216,11 +222,6 @@ class SimVehicle:
         self._free_start: float | None = None
         self._intervals = dict(DEFAULT_INTERVALS)
         self._next_due: dict[int, float] = {}
-        self._params = self._params if hasattr(self, "_params") else [
-            _Param("SYSID_THISMAV", float(sysid), 6),
-            _Param("FLYSEND_N_SENSE", float(self.n_sense), 6),
-            _Param("FLYSEND_CELL_M", float(self.frame.resolution_m), 9),
-        ]
 
     # -- small helpers ----------------------------------------------------------
 
