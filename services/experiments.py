@@ -168,7 +168,12 @@ def _sha(data: bytes) -> str:
 
 @functools.cache
 def code_version() -> str:
-    """Hash of the source of the packages that produce results (computed once per process)."""
+    """Hash of the source of the packages that produce results, computed once: the code this process runs."""
+    return source_version()
+
+
+def source_version() -> str:
+    """Hash of those source files as they are on disk now: the code a freshly started worker runs."""
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
     for pkg in CODE_PACKAGES:
@@ -197,13 +202,13 @@ def map_digest(map_yaml: Path) -> str:
     return _sha(b"\0".join(parts))
 
 
-def scenario_fingerprint(sc) -> dict:
-    """What, besides the run spec, decides a run's result."""
+def scenario_fingerprint(sc, code: str | None = None) -> dict:
+    """What, besides the run spec, decides a run's result (``code`` defaults to this process's)."""
     cfg = Path(sc.config_path) if sc.config_path is not None else None
     return {"format": STORE_FORMAT,
             "config": _sha(cfg.read_bytes()) if cfg is not None and cfg.is_file() else "none",
             "map": map_digest(Path(sc.map_path)),
-            "code": code_version()}
+            "code": code or code_version()}
 
 
 def run_key(fingerprint: dict, spec: RunSpec) -> str:
@@ -447,7 +452,9 @@ def run_sweep(sc, out: str | Path, *, frameworks: Sequence[str], budgets: Sequen
     specs = plan_runs(list(frameworks), run_budgets, trials, seed, config_team_budget=tb)
     out = Path(out)
     store = RunStore(out)
-    fp = scenario_fingerprint(sc)
+    # Worker processes start fresh and run the files as they are now; jobs=1 runs the code already imported here.
+    code = code_version() if jobs == 1 and executor == "local" else source_version()
+    fp = scenario_fingerprint(sc, code)
     keys = {spec: run_key(fp, spec) for spec in specs}
     done: dict[RunSpec, dict] = {}
     for spec in specs:
@@ -464,7 +471,6 @@ def run_sweep(sc, out: str | Path, *, frameworks: Sequence[str], budgets: Sequen
 
     bar = tqdm(total=len(todo), desc=sc.name, unit="run", file=sys.stderr, disable=not progress or not todo,
                dynamic_ncols=True, smoothing=0.1)
-    code = code_version()
 
     def on_done(spec: RunSpec, rec: dict) -> None:
         if rec.get("status") != "failed" and rec.get("code") != code:
