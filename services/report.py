@@ -511,7 +511,9 @@ def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: i
         "trials, so absolute costs and cell counts differ from the paper's; compare the ratios. The paper's ratios "
         "come from its Tables 1–2 (one run of the Figure 8 team on its 32×32 terrain, B = 27): UI 6637.6, "
         "FI₁ 1979.0 (9996 cells), MILP₁ 1957.3 (1041 cells), FI₀ 2038.0 (9114 cells), MILP₀ 2155.5 (925 cells). "
-        "Our closest counterpart is the terrain32 config team (the same start and goal cells).", "",
+        "Our closest counterpart is the terrain32 config team (the same start and goal cells)."
+        + (f" With {trials} trials the means are noisy (the paper used 50): read the observations with that in mind."
+           if trials < 20 else ""), "",
         "## Ratios against the paper", "", _md_table(head, body), "",
         "## The paper's observations, tested on our data", "",
     ]
