@@ -190,8 +190,14 @@ def draw_tradeoff(rows: Sequence[Mapping], path: str | Path, *, title: str = "")
         ax.plot(xs, ys, color="green", linewidth=0.8, alpha=0.5)
         ax.scatter(xs, ys, marker="*", s=110, color="limegreen", edgecolor="darkgreen", zorder=3,
                    label=f"MILP{'₀₁'[i]} (B cells)")
+        xr = (max(xs + [1.0]) - min(xs + [0.0])) or 1.0
+        yr = (max(ys + [1.0]) - min(ys + [0.0])) or 1.0
+        labelled: list[tuple[float, float]] = []
         for x, y, b in zip(xs, ys, bs):
-            ax.annotate(f"B={b}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+            # crowded stars (large B saturates) keep the label of the first; the CSV has every value
+            if all(abs(x - lx) > 0.04 * xr or abs(y - ly) > 0.04 * yr for lx, ly in labelled):
+                ax.annotate(f"B={b}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+                labelled.append((x, y))
         if pts["fi"]:
             ax.scatter(*zip(pts["fi"]), marker="s", s=60, color="tab:blue", zorder=3, label=LABELS[f"fi{i}"])
         if pts["ui"]:
