@@ -13,9 +13,15 @@ from __future__ import annotations
 
 import heapq
 import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
+
+try:
+    from services import _astar
+except ImportError:  # not compiled: plan_seeker falls back to plan_seeker_reference
+    _astar = None
 
 Cell = tuple[int, int]
 
@@ -43,6 +49,47 @@ def path_cost(step_costs: np.ndarray, path: Sequence[Cell]) -> float:
 
 def plan_seeker(step_costs: np.ndarray, start: Cell, goal: Cell, lambda1: float) -> list[Cell] | None:
     """Optimal 4-connected seeker path, eq. (4), by A* with a Manhattan heuristic.
+
+    ``step_costs`` comes from :func:`seeker_step_costs`. Every move costs at
+    least ``lambda1``, so ``lambda1 * manhattan`` is admissible and consistent
+    and A* returns a path of minimum eq. (3) cost. Returns the cell list from
+    ``start`` to ``goal`` inclusive, or None when the goal cannot be reached.
+
+    Runs the compiled port (``services._astar``) of
+    :func:`plan_seeker_reference`: the same pops, pushes and double
+    arithmetic, hence the same path, tie-breaks included. Without the
+    extension it warns once and runs the reference.
+    """
+    h, w = step_costs.shape
+    sx, sy = start
+    gx, gy = goal
+    if not (0 <= sx < w and 0 <= sy < h and 0 <= gx < w and 0 <= gy < h):
+        raise ValueError(f"start {start} or goal {goal} outside the {w}x{h} map")
+    if start == goal:
+        return [start]
+    if _astar is None or step_costs.dtype.kind not in "biuf":
+        if _astar is None:
+            _warn_no_extension()
+        return plan_seeker_reference(step_costs, start, goal, lambda1)
+    costs = np.ascontiguousarray(step_costs, dtype=np.float64)
+    return _astar.plan(costs, w, h, int(sx), int(sy), int(gx), int(gy), float(lambda1))
+
+
+_warned = False
+
+
+def _warn_no_extension() -> None:
+    global _warned
+    if not _warned:
+        _warned = True
+        warnings.warn("services._astar is not built (pip install -e . compiles it): "
+                      "the seeker A* runs in pure Python, 10-40x slower", RuntimeWarning, stacklevel=3)
+
+
+def plan_seeker_reference(step_costs: np.ndarray, start: Cell, goal: Cell, lambda1: float) -> list[Cell] | None:
+    """Optimal 4-connected seeker path, eq. (4), by A* with a Manhattan heuristic (pure Python).
+
+    The oracle of :func:`plan_seeker`, which runs the same algorithm compiled.
 
     ``step_costs`` comes from :func:`seeker_step_costs`. Every move costs at
     least ``lambda1``, so ``lambda1 * manhattan`` is admissible and consistent
