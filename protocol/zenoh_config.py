@@ -17,6 +17,10 @@ Topologies:
 
 Every command line gets the same flags from :func:`add_zenoh_args` and turns
 them into a :class:`ZenohEndpoint` with :func:`endpoint_from_args`.
+
+Across hosts, ``--zenoh-tls-dir`` switches every link to mutual TLS with the
+process's own certificate, and a router's ``--zenoh-acl`` loads access-control
+rules (:mod:`protocol.zenoh_security`, docs/security.md).
 """
 from __future__ import annotations
 
@@ -40,6 +44,11 @@ def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
     if ":" in host and not host.startswith("["):
         host = f"[{host}]"
     return f"tcp/{host}:{int(port)}"
+
+
+def tls_endpoint(port: int, host: str = "127.0.0.1") -> str:
+    """``tls/<host>:<port>`` (IPv6 hosts get brackets)."""
+    return "tls/" + tcp_endpoint(port, host).split("/", 1)[1]
 
 
 def free_tcp_port() -> int:
@@ -88,6 +97,12 @@ class ZenohEndpoint:
     with no ``connect`` connects there. A peer with neither is alone (useful
     for a single process). ``config_file`` (a Zenoh JSON5 file, e.g. for TLS or
     authentication) is loaded first and then overridden by the fields here.
+
+    ``tls_dir`` (certificates of :mod:`protocol.certs`) turns on mutual TLS as
+    identity ``tls_name`` (default ``router`` for a router; required
+    otherwise): only ``tls/`` endpoints are then accepted, and the defaults
+    become ``tls/127.0.0.1:7447``. ``acl_file`` (a router only) holds the
+    access-control rules (``python -m protocol.zenoh_security acl``).
     """
 
     mode: str = "peer"
@@ -96,6 +111,9 @@ class ZenohEndpoint:
     gossip: bool = False
     allow_all_interfaces: bool = False
     config_file: str | None = None
+    tls_dir: str | None = None
+    tls_name: str | None = None
+    acl_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -104,20 +122,46 @@ class ZenohEndpoint:
             raise ConfigError("zenoh listen/connect must be lists of endpoints, not one string")
         listen = tuple(self.listen)
         connect = tuple(self.connect)
+        tls = self.tls_dir is not None
+        default = tls_endpoint(DEFAULT_ROUTER_PORT) if tls else tcp_endpoint(DEFAULT_ROUTER_PORT)
         if self.mode == "client":
             if listen:
                 raise ConfigError("--zenoh-listen: a client does not listen; use peer or router mode")
             if not connect:
-                connect = (tcp_endpoint(DEFAULT_ROUTER_PORT),)
+                connect = (default,)
         if self.mode == "router" and not listen:
-            listen = (tcp_endpoint(DEFAULT_ROUTER_PORT),)
+            listen = (default,)
         for e in listen:
             _check_endpoint(e, listen=True, allow_all_interfaces=self.allow_all_interfaces)
         for e in connect:
             _check_endpoint(e, listen=False, allow_all_interfaces=self.allow_all_interfaces)
+        if tls:
+            for flag, eps in (("--zenoh-listen", listen), ("--zenoh-connect", connect)):
+                for e in eps:
+                    if not e.startswith("tls/"):
+                        raise ConfigError(f"{flag} {e!r}: with --zenoh-tls-dir every endpoint must be tls/<host>:<port>")
+            if self.tls_name is None:
+                if self.mode != "router":
+                    raise ConfigError("--zenoh-tls-dir needs --zenoh-tls-name (the certificate to present, "
+                                      "e.g. seeker1, supporter, clock)")
+                object.__setattr__(self, "tls_name", "router")
+        elif self.tls_name is not None:
+            raise ConfigError("--zenoh-tls-name needs --zenoh-tls-dir (where the certificates are)")
+        if self.acl_file is not None and self.mode != "router":
+            raise ConfigError("--zenoh-acl: access-control rules are enforced by the router; use --zenoh-mode router")
         object.__setattr__(self, "listen", listen)
         object.__setattr__(self, "connect", connect)
         object.__setattr__(self, "gossip", bool(self.gossip))
+
+    @classmethod
+    def tls_router(cls, port: int, tls_dir: str, **kw) -> ZenohEndpoint:
+        """A mutual-TLS router listening on loopback ``port`` (add ``acl_file=…`` for access control)."""
+        return cls(mode="router", listen=(tls_endpoint(port),), tls_dir=str(tls_dir), **kw)
+
+    @classmethod
+    def tls_client(cls, port: int, tls_dir: str, name: str, **kw) -> ZenohEndpoint:
+        """A client of the loopback mutual-TLS router on ``port``, presenting certificate ``name``."""
+        return cls(mode="client", connect=(tls_endpoint(port),), tls_dir=str(tls_dir), tls_name=name, **kw)
 
     @classmethod
     def peer_listening(cls, port: int, **kw) -> ZenohEndpoint:
@@ -140,8 +184,12 @@ class ZenohEndpoint:
         return cls(mode="client", connect=(tcp_endpoint(port),), **kw)
 
     def config_items(self) -> dict[str, object]:
-        """The Zenoh config entries this endpoint sets (path -> JSON value)."""
-        return {
+        """The Zenoh config entries this endpoint sets (path -> JSON value).
+
+        With TLS this checks that the certificate files exist; with an ACL it
+        reads the rules file (both raise :class:`ConfigError`).
+        """
+        items: dict[str, object] = {
             "mode": self.mode,
             "scouting/multicast/enabled": False,
             # Without multicast there is nothing to wait for; Zenoh's default
@@ -151,6 +199,14 @@ class ZenohEndpoint:
             "listen/endpoints": list(self.listen),
             "connect/endpoints": list(self.connect),
         }
+        if self.tls_dir is not None or self.acl_file is not None:
+            from protocol import zenoh_security
+
+            if self.tls_dir is not None:
+                items.update(zenoh_security.tls_items(self.tls_dir, self.tls_name, listens=self.mode != "client"))
+            if self.acl_file is not None:
+                items["access_control"] = zenoh_security.load_acl(self.acl_file)
+        return items
 
     def to_config(self):
         """A fresh ``zenoh.Config`` for this endpoint."""
@@ -177,6 +233,10 @@ class ZenohEndpoint:
             parts.append("connect " + ",".join(self.connect))
         if self.gossip:
             parts.append("gossip")
+        if self.tls_dir is not None:
+            parts.append(f"mtls as {self.tls_name}")
+        if self.acl_file is not None:
+            parts.append(f"acl {self.acl_file}")
         return " ".join(parts)
 
 
@@ -195,10 +255,24 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str = "peer
                    help="allow listening on 0.0.0.0 / [::] (every network interface)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="Zenoh JSON5 config file loaded first (TLS, auth); the flags above override it")
+    g.add_argument("--zenoh-tls-dir", default=None, metavar="DIR",
+                   help="mutual TLS on every link with the certificates in DIR (python -m protocol.certs); "
+                        "endpoints must then be tls/HOST:PORT")
+    g.add_argument("--zenoh-tls-name", default=None, metavar="NAME",
+                   help="which certificate of --zenoh-tls-dir to present: clock, supporter, seeker<k> "
+                        "(default for a router: router)")
+    g.add_argument("--zenoh-acl", default=None, metavar="FILE",
+                   help="router only: access-control rules (python -m protocol.zenoh_security acl)")
 
 
-def endpoint_from_args(ns: argparse.Namespace) -> ZenohEndpoint:
-    """The :class:`ZenohEndpoint` described by the flags of :func:`add_zenoh_args`."""
+def endpoint_from_args(ns: argparse.Namespace, *, tls_name: str | None = None) -> ZenohEndpoint:
+    """The :class:`ZenohEndpoint` described by the flags of :func:`add_zenoh_args`.
+
+    ``tls_name``: the certificate name to use with ``--zenoh-tls-dir`` when
+    ``--zenoh-tls-name`` is not given (a service knows who it is).
+    """
+    tls_dir = getattr(ns, "zenoh_tls_dir", None)
+    name = getattr(ns, "zenoh_tls_name", None) or (tls_name if tls_dir is not None else None)
     return ZenohEndpoint(
         mode=ns.zenoh_mode,
         listen=tuple(ns.zenoh_listen or ()),
@@ -206,4 +280,7 @@ def endpoint_from_args(ns: argparse.Namespace) -> ZenohEndpoint:
         gossip=ns.zenoh_gossip,
         allow_all_interfaces=ns.zenoh_allow_all_interfaces,
         config_file=ns.zenoh_config,
+        tls_dir=tls_dir,
+        tls_name=name,
+        acl_file=getattr(ns, "zenoh_acl", None),
     )
