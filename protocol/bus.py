@@ -24,7 +24,6 @@ from collections.abc import Sequence
 import queue
 import threading
 from abc import ABC, abstractmethod
-from collections import deque
 from time import monotonic
 from typing import Callable
 
@@ -42,13 +41,16 @@ class BusClosed(RuntimeError):
     """The subscription or bus is closed and has nothing left to give."""
 
 
+_CLOSED = object()  # queued by close() to wake blocked readers
+
+
 class Subscription:
     """A thread-safe FIFO of ``(key, frame)`` pairs for one key expression.
 
     Producers (the bus, possibly on a foreign thread) call :meth:`_deliver`;
     consumers call :meth:`get` or :meth:`drain`. Closing wakes blocked readers;
-    frames already queued can still be read, after which :meth:`get` raises
-    :class:`BusClosed`.
+    frames queued before the close can still be read, after which :meth:`get`
+    raises :class:`BusClosed`.
     """
 
     def __init__(self, keyexpr: str | Sequence[str], on_close: Callable[[Subscription], None] | None = None):
@@ -59,9 +61,11 @@ class Subscription:
             raise ValueError("a subscription needs at least one key expression")
         self.keyexprs = tuple(keys.check_keyexpr(k) for k in exprs)
         self.keyexpr = self.keyexprs[0] if len(self.keyexprs) == 1 else "|".join(self.keyexprs)
-        self._items: deque[Received] = deque()
-        self._cond = threading.Condition()
+        # SimpleQueue: C-implemented, so a Zenoh callback thread hands over a
+        # frame in well under a microsecond.
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
+        self._exhausted = False  # a reader has reached the close marker
         self._on_close = on_close
 
     @property
@@ -73,11 +77,13 @@ class Subscription:
         return any(keys.key_matches(k, key) for k in self.keyexprs)
 
     def _deliver(self, key: str, frame: bytes) -> None:
-        with self._cond:
-            if self._closed:
-                return
-            self._items.append((key, frame))
-            self._cond.notify()
+        if not self._closed:
+            self._q.put((key, frame))
+
+    def _hit_close_marker(self) -> BusClosed:
+        self._exhausted = True
+        self._q.put(_CLOSED)  # for any other blocked reader
+        return BusClosed(f"subscription to {self.keyexpr!r} is closed")
 
     def get(self, timeout: float | None = None) -> Received:
         """The next ``(key, frame)``; block up to ``timeout`` s (None: forever).
@@ -85,33 +91,42 @@ class Subscription:
         Raises :class:`BusTimeout` on timeout, :class:`BusClosed` once closed
         and empty.
         """
-        with self._cond:
-            if not self._items and not self._closed:
-                if timeout is None:
-                    self._cond.wait_for(lambda: self._items or self._closed)
-                elif not self._cond.wait_for(lambda: self._items or self._closed, timeout):
-                    raise BusTimeout(f"nothing on {self.keyexpr!r} within {timeout} s")
-            if self._items:
-                return self._items.popleft()
+        if self._exhausted:
             raise BusClosed(f"subscription to {self.keyexpr!r} is closed")
+        try:
+            item = self._q.get(timeout=timeout) if timeout is None or timeout > 0 else self._q.get_nowait()
+        except queue.Empty:
+            raise BusTimeout(f"nothing on {self.keyexpr!r} within {timeout} s") from None
+        if item is _CLOSED:
+            raise self._hit_close_marker()
+        return item
 
     def drain(self) -> list[Received]:
         """Everything queued now, oldest first, without blocking."""
-        with self._cond:
-            items = list(self._items)
-            self._items.clear()
-            return items
+        out: list[Received] = []
+        if self._exhausted:
+            return out
+        get = self._q.get_nowait
+        while True:
+            try:
+                item = get()
+            except queue.Empty:
+                return out
+            if item is _CLOSED:
+                self._hit_close_marker()
+                return out
+            out.append(item)
 
     def __len__(self) -> int:
-        return len(self._items)
+        """Frames queued now (approximate while a producer is delivering)."""
+        return 0 if self._exhausted else max(0, self._q.qsize() - self._closed)
 
     def close(self) -> None:
         """Stop receiving. Idempotent; wakes any blocked :meth:`get`."""
-        with self._cond:
-            if self._closed:
-                return
-            self._closed = True
-            self._cond.notify_all()
+        if self._closed:
+            return
+        self._closed = True
+        self._q.put(_CLOSED)
         if self._on_close is not None:
             self._on_close(self)
 
@@ -122,7 +137,7 @@ class Subscription:
         self.close()
 
     def __repr__(self) -> str:
-        state = "closed" if self._closed else f"{len(self._items)} queued"
+        state = "closed" if self._closed else f"{len(self)} queued"
         return f"<Subscription {self.keyexpr!r} {state}>"
 
 

@@ -32,6 +32,21 @@ def _one_line(exc: Exception) -> str:
     return str(exc).split(" at /", 1)[0].strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
+_OPEN: set[ZenohBus] = set()  # strong refs: an unclosed bus stays reachable for the exit hook
+
+
+def _close_open_buses() -> None:
+    for bus in list(_OPEN):
+        bus.close()
+
+
+# zenoh-python runs Python callbacks on a non-daemon thread that lives until
+# the subscriber is undeclared, so a process that forgets close() would hang at
+# exit (eclipse-zenoh/zenoh-python#434). threading's own exit hooks run before
+# non-daemon threads are joined; plain atexit runs too late.
+getattr(threading, "_register_atexit", lambda f: None)(_close_open_buses)
+
+
 class ZenohOpenError(UserError):
     """The Zenoh session could not be opened (e.g. no router at the connect endpoint)."""
 
@@ -58,6 +73,7 @@ class ZenohBus(Bus):
         self._token_base = uuid.uuid4().hex[:16]
         self._token_seq = itertools.count()
         self._closed = False
+        _OPEN.add(self)
 
     @property
     def session(self) -> zenoh.Session:
@@ -93,12 +109,29 @@ class ZenohBus(Bus):
         def on_sample(sample: zenoh.Sample) -> None:
             deliver(str(sample.key_expr), sample.payload.to_bytes())
 
+        def on_sample_unless_earlier(earlier: tuple[str, ...]):
+            # Overlapping expressions (``a/*`` and ``a/b``) are two Zenoh
+            # subscribers; deliver each frame once, like MemoryBus does.
+            def cb(sample: zenoh.Sample) -> None:
+                key = str(sample.key_expr)
+                if not any(keys.key_matches(e, key) for e in earlier):
+                    deliver(key, sample.payload.to_bytes())
+            return cb
+
         with self._lock:
             if self._closed:
                 raise BusClosed("subscribe on a closed ZenohBus")
             entries = []
-            for expr in sub.keyexprs:
-                zsub = self._session.declare_subscriber(expr, on_sample)
+            for i, expr in enumerate(sub.keyexprs):
+                earlier = tuple(e for e in sub.keyexprs[:i] if zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(expr)))
+                cb = on_sample_unless_earlier(earlier) if earlier else on_sample
+                # zenoh-python runs each subscriber's callback on its own Python
+                # thread (indirect), which loses the order between the
+                # expressions of one subscription. With several expressions the
+                # callback runs on the Zenoh thread that received the sample
+                # instead (it only enqueues): ordered, but ~2x slower.
+                handler = zenoh.handlers.Callback(cb, indirect=len(sub.keyexprs) == 1)
+                zsub = self._session.declare_subscriber(expr, handler)
                 # Declared after the subscriber, so whoever sees the token can already reach it.
                 token_id = f"{self._token_base}-{next(self._token_seq)}"
                 token = self._session.liveliness().declare_token(keys.subscription_token_key(token_id, expr))
@@ -176,6 +209,7 @@ class ZenohBus(Bus):
             self._closed = True
             subs = list(self._subs)
             pubs, self._pubs = list(self._pubs.values()), {}
+        _OPEN.discard(self)
         for sub in subs:
             sub.close()
         for pub in pubs:

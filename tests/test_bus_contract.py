@@ -129,6 +129,26 @@ def test_wildcards_match_like_zenoh(net, run_id):
         assert sub.drain() == []
 
 
+def test_one_subscription_on_several_expressions_gets_each_frame_once(net, run_id):
+    exprs = [keys.all_requests(run_id), keys.request_key(run_id, 1), keys.tick_key(run_id), keys.all_keys(run_id)]
+    sub = net.sub_bus().subscribe(exprs)
+    assert sub.keyexprs == tuple(exprs)
+    published = [keys.request_key(run_id, 1), keys.tick_key(run_id), keys.request_key(run_id, 2),
+                 keys.cells_key(run_id, 0), keys.request_key(run_id + "x", 1)]
+    for k in published[:4]:
+        net.pub.wait_for_subscribers(k)
+    for i, k in enumerate(published * 3):
+        net.pub.publish(k, i.to_bytes(2, "big"))
+    expected = [(k, i.to_bytes(2, "big")) for i, k in enumerate(published * 3) if sub.matches(k)]
+    assert len(expected) == 12
+    assert receive(sub, len(expected)) == expected
+    net.pub.publish(keys.tick_key(run_id), b"end")  # nothing doubled is still in flight
+    assert sub.get(GET) == (keys.tick_key(run_id), b"end")
+    assert sub.drain() == []
+    with pytest.raises(ValueError):
+        net.sub_bus().subscribe([])
+
+
 def test_one_bus_keeps_publish_order_across_keys(net, run_id):
     sub = net.sub_bus().subscribe(keys.all_keys(run_id))
     ks = [keys.cells_key(run_id, s) for s in range(3)] + [keys.tick_key(run_id)]

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import json
 import socket
+import subprocess
+import sys
 
 import pytest
 
@@ -133,3 +135,21 @@ def test_a_listening_peer_listens_on_loopback_only(run_id):
             assert sub.get(5) == (keys.tick_key(run_id), b"t")
             links = [(str(link.src), str(link.dst)) for link in a.session.info.links()]
         assert links and all("127.0.0.1" in src and "127.0.0.1" in dst for src, dst in links)
+
+
+def test_a_process_that_forgets_close_still_exits():
+    # zenoh-python keeps a non-daemon thread per callback subscriber; the bus
+    # closes itself at interpreter exit so the process does not hang.
+    script = (
+        "from protocol.zenoh_bus import ZenohBus\n"
+        "from protocol.zenoh_config import ZenohEndpoint\n"
+        "bus = ZenohBus(ZenohEndpoint())\n"
+        "sub = bus.subscribe(['flysend/x/clock/tick', 'flysend/x/**'])\n"
+        "one = bus.subscribe('flysend/x/clock/tick')\n"
+        "bus.publish('flysend/x/clock/tick', b't')\n"
+        "assert one.get(5) == ('flysend/x/clock/tick', b't')\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "ok"
