@@ -9,7 +9,8 @@ Counting subscribers: a Zenoh publisher's matching status only says whether
 *some* subscriber matches. So that a publisher can wait for ``count`` of them,
 every subscription made through a :class:`ZenohBus` also declares a liveliness
 token ``flysend_bus/sub/<token>/<keyexpr>`` (see :mod:`protocol.keys`), and
-:meth:`ZenohBus.wait_for_subscribers` counts the tokens that intersect the key.
+:meth:`ZenohBus.wait_for_subscribers` counts the subscriptions whose tokens intersect
+the key (a subscription to several expressions counts once).
 """
 from __future__ import annotations
 
@@ -122,6 +123,8 @@ class ZenohBus(Bus):
             if self._closed:
                 raise BusClosed("subscribe on a closed ZenohBus")
             entries = []
+            # One id for all expressions of this subscription: it counts once.
+            token_id = f"{self._token_base}-{next(self._token_seq)}"
             for i, expr in enumerate(sub.keyexprs):
                 earlier = tuple(e for e in sub.keyexprs[:i] if zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(expr)))
                 cb = on_sample_unless_earlier(earlier) if earlier else on_sample
@@ -133,7 +136,6 @@ class ZenohBus(Bus):
                 handler = zenoh.handlers.Callback(cb, indirect=len(sub.keyexprs) == 1)
                 zsub = self._session.declare_subscriber(expr, handler)
                 # Declared after the subscriber, so whoever sees the token can already reach it.
-                token_id = f"{self._token_base}-{next(self._token_seq)}"
                 token = self._session.liveliness().declare_token(keys.subscription_token_key(token_id, expr))
                 entries.append((zsub, token))
             self._subs[sub] = entries
@@ -178,7 +180,7 @@ class ZenohBus(Bus):
                 cond.notify_all()
 
         def ready() -> bool:
-            return self._closed or (state["matching"] and (count == 1 or len(tokens) >= count))
+            return self._closed or (state["matching"] and (count == 1 or len({keys.token_of(t) for t in tokens}) >= count))
 
         listener = pub.declare_matching_listener(on_matching)
         token_sub = None
@@ -199,7 +201,7 @@ class ZenohBus(Bus):
         if not ok:
             raise BusTimeout(
                 f"fewer than {count} subscribers on {key!r} after {timeout} s "
-                f"(matching={state['matching']}, flysend subscriptions seen={len(tokens)})"
+                f"(matching={state['matching']}, flysend subscriptions seen={len({keys.token_of(t) for t in tokens})})"
             )
 
     def close(self) -> None:

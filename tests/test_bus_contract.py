@@ -286,6 +286,14 @@ def test_wait_for_two_subscribers(net, run_id):
     assert b.get(GET) == (key, b"both")
 
 
+def test_a_subscription_to_several_expressions_counts_once(net, run_id):
+    key = keys.request_key(run_id, 1)
+    net.sub_bus().subscribe([keys.all_requests(run_id), key, keys.all_keys(run_id)])
+    net.pub.wait_for_subscribers(key, count=1, timeout=GET)
+    with pytest.raises(BusTimeout):
+        net.pub.wait_for_subscribers(key, count=2, timeout=0.3)
+
+
 def test_wait_for_subscribers_wakes_when_one_appears(net2, run_id):
     key = keys.done_key(run_id, 1)
     bus = net2.sub_bus()
