@@ -18,7 +18,7 @@ from protocol.cells import CellCodec
 from protocol.codec import Codec, Decoder
 from protocol.dialect import flysend
 from protocol.ids import COMPANION_COMPID, SUPPORTER_AGENT, agent_sysid
-from protocol.messages import MapCells, PathRequest
+from protocol.messages import CellsAck, MapCells, PathRequest
 from protocol.signing import SigningConfig
 
 RejectHook = Callable[[str, str, bytes], None]
@@ -54,11 +54,16 @@ class SeekerEndpoint(_Endpoint):
         self.run = run
         self.request_key = keys.request_key(run, seeker)
         self.cells_key = keys.cells_key(run, seeker)
+        self.ack_key = keys.ack_key(run, seeker)
         self.cells_sub = bus.subscribe(self.cells_key) if listen else None
 
     def send_request(self, req: PathRequest) -> None:
         for frame in self.codec.encode(req):
             self.bus.publish(self.request_key, frame)
+
+    def send_ack(self, ack: CellsAck) -> None:
+        for frame in self.codec.encode(ack):
+            self.bus.publish(self.ack_key, frame)
 
     def poll_cells(self) -> list[MapCells]:
         out = []
@@ -79,21 +84,36 @@ class SupporterEndpoint(_Endpoint):
         super().__init__(SUPPORTER_AGENT, cell_codec, map_size, **kw)
         self.run = run
         self.gate = BudgetGate(bus, budget_bits, cell_codec.b0, period_steps)
-        self.requests_sub = bus.subscribe(keys.all_requests(run)) if listen else None
+        self.requests_sub = bus.subscribe([keys.all_requests(run), keys.all_acks(run)]) if listen else None
+        self.acks: list[CellsAck] = []
 
     def poll_requests(self, step: int) -> dict[int, PathRequest]:
-        """This step's requests, one per seeker (a later one replaces an earlier one)."""
+        """The requests that arrived, the newest per seeker (none from after ``step``)."""
         out: dict[int, PathRequest] = {}
         for key, frame in self.requests_sub.drain():
+            if keys.parse_key(key)[0] == "ack":
+                self.acks.extend(self.decode_acks(key, frame))
+                continue
             for v in self.decode_requests(key, frame, step):
-                out[v.seeker] = v
+                if v.seeker not in out or v.step >= out[v.seeker].step:
+                    out[v.seeker] = v
         return out
 
+    def take_acks(self) -> list[CellsAck]:
+        """Acks gathered by :meth:`poll_requests` (in arrival order)."""
+        out, self.acks = self.acks, []
+        return out
+
+    def decode_acks(self, key: str, frame: bytes) -> list[CellsAck]:
+        """Acks a frame completes; one counts only on its own seeker's key."""
+        _, sid = keys.parse_key(key)
+        return [v for v in self._feed(key, frame) if isinstance(v, CellsAck) and v.seeker == sid]
+
     def decode_requests(self, key: str, frame: bytes, step: int) -> list[PathRequest]:
-        """Requests a frame completes; one counts only on its own seeker's key and for ``step``."""
+        """Requests a frame completes; one counts only on its own seeker's key and up to ``step``."""
         _, sid = keys.parse_key(key)
         return [v for v in self._feed(key, frame)
-                if isinstance(v, PathRequest) and v.seeker == sid and v.step == step]
+                if isinstance(v, PathRequest) and v.seeker == sid and v.step <= step]
 
     def send_cells(self, msg: MapCells) -> None:
         for frame in self.codec.encode(msg):

@@ -28,6 +28,8 @@ class StepStatus(IntEnum):
     OK = 0
     ARRIVED = 1
     FAILED = 2
+    REQUESTED = 3
+    """Mid-step: a seeker sent its path request (the radio may have lost it)."""
 
 
 Cell = tuple[int, int]

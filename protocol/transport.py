@@ -11,19 +11,25 @@ from protocol import keys
 from protocol.bus import MemoryBus
 from protocol.cells import CellCodec
 from protocol.endpoints import SeekerEndpoint, SupporterEndpoint
-from protocol.messages import MapCells, PathRequest
+from protocol.faults import FaultyBus, LinkPlan
+from protocol.messages import CellsAck, MapCells, PathRequest
 
 
 class BusTransport:
     def __init__(self, run: str, seekers: list[int], cell_codec: CellCodec, map_size: tuple[int, int], *,
-                 budget_bits: int | None, period_steps: int = 1, signing=None, on_reject=None) -> None:
+                 budget_bits: int | None, period_steps: int = 1, signing=None, on_reject=None,
+                 links: LinkPlan | None = None) -> None:
         self.run = run
         self.bus = MemoryBus()
         self.recorder = self.bus.subscribe(keys.all_keys(run))
         kw = {"signing": signing, "on_reject": on_reject}
-        self.supporter = SupporterEndpoint(self.bus, run, cell_codec, map_size, budget_bits=budget_bits,
+        # Each agent publishes through its own radio (the link models), as in separate processes.
+        plan = links or LinkPlan()
+        self.radios = [FaultyBus(self.bus, plan) for _ in range(len(seekers) + 1)]
+        self.supporter = SupporterEndpoint(self.radios[0], run, cell_codec, map_size, budget_bits=budget_bits,
                                            period_steps=period_steps, **kw)
-        self.seekers = {sid: SeekerEndpoint(self.bus, run, sid, cell_codec, map_size, **kw) for sid in seekers}
+        self.seekers = {sid: SeekerEndpoint(self.radios[i], run, sid, cell_codec, map_size, **kw)
+                        for i, sid in enumerate(seekers, 1)}
 
     # -- services.simulator.Transport ------------------------------------
     def send_request(self, req: PathRequest) -> None:
@@ -37,6 +43,24 @@ class BusTransport:
 
     def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
         return self.seekers[seeker].poll_cells()
+
+    def send_ack(self, ack: CellsAck) -> None:
+        self.seekers[ack.seeker].send_ack(ack)
+
+    def collect_acks(self, step: int) -> list[CellsAck]:
+        return self.supporter.take_acks()
+
+    def set_step(self, step: int) -> None:
+        """Deliver the frames the links held back until ``step``."""
+        for radio in self.radios:
+            radio.set_step(step)
+
+    def link_stats(self) -> dict:
+        out: dict[str, int] = {}
+        for radio in self.radios:
+            for k, v in radio.stats().items():
+                out[k] = out.get(k, 0) + v
+        return out
 
     # -- accounting ------------------------------------------------------
     def recorded(self) -> list[tuple[str, bytes]]:

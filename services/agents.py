@@ -25,8 +25,9 @@ from protocol.cells import CellCodec, cell_bits
 from protocol.codec import Decoder
 from protocol.dialect import flysend
 from protocol.endpoints import AgentClock, ClockEndpoint, SeekerEndpoint, SupporterEndpoint
+from protocol.faults import FaultyBus, LinkPlan
 from protocol.ids import SUPPORTER_AGENT
-from protocol.messages import MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
+from protocol.messages import CellsAck, MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
 from protocol.vehicle_link import VehicleLink, VehicleLinkError
 from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
 from services.seeker import Seeker
@@ -135,10 +136,12 @@ class SeekerService(_Service):
 
     def __init__(self, spec: RunSpec, sid: int, bus: Bus, link: VehicleLink, **kw) -> None:
         self.agent = sid
-        super().__init__(spec, bus, link, [keys.cells_key(spec.run_id, sid)], **kw)
+        super().__init__(spec, bus, link, [keys.cells_key(spec.run_id, sid), keys.done_key(spec.run_id, SUPPORTER_AGENT)],
+                         **kw)
         start, goal = spec.team.seekers[sid - 1]
         self.seeker = Seeker(sid, start, goal, spec.sc.occ.shape, spec.sc.params)
-        self.ep = SeekerEndpoint(bus, spec.run_id, sid, spec.cell_codec(), spec.map_size, listen=False,
+        self.radio = FaultyBus(bus, spec.sc.links or LinkPlan())
+        self.ep = SeekerEndpoint(self.radio, spec.run_id, sid, spec.cell_codec(), spec.map_size, listen=False,
                                  signing=self.signing)
         self.tick_decoder = Decoder(flysend, cell_codec=spec.cell_codec(), map_size=spec.map_size,
                                     signing=self.signing)
@@ -146,14 +149,24 @@ class SeekerService(_Service):
         self.steps = 0
         self._pending: tuple[int, int] | None = None
 
-    def _wait_cells(self, step: int) -> MapCells:
+    def _receive_until_supporter_done(self, step: int) -> None:
+        """Merge every map-cell message that arrives until the supporter reports step ``step`` done.
+
+        The supporter reports after its last send of the step, on the same
+        session, so nothing it sent this step is still on the way — and a lost
+        or delayed message cannot hang the lockstep.
+        """
+        s = self.seeker
         while True:
             key, frame = self._next()
-            if key != self.ep.cells_key:
-                continue
-            for m in self.ep.decode_cells(key, frame):
-                if m.step == step:
-                    return m
+            kind, ident = keys.parse_key(key)
+            if key == self.ep.cells_key:
+                for m in self.ep.decode_cells(key, frame):
+                    s.receive_message(m, step)
+            elif kind == "done" and ident == SUPPORTER_AGENT:
+                for v in self.tick_decoder.feed(frame):
+                    if isinstance(v, StepDone) and v.agent == SUPPORTER_AGENT and v.step == step:
+                        return
 
     def _wait_tick(self) -> StepTick:
         while True:
@@ -172,11 +185,13 @@ class SeekerService(_Service):
         want = {self.clock.done_key: 3 if talks else 2}
         if talks:
             want[self.ep.request_key] = 2
+            want[self.ep.ack_key] = 2
         self._wait_consumers(want)
         observed = -1
         while True:
             tick = self._wait_tick()
             k = tick.step
+            self.radio.set_step(k)  # frames the links held back are due now
             if k != observed:
                 obs = self._observe(k)
                 observed = k
@@ -195,8 +210,16 @@ class SeekerService(_Service):
                 self.clock.done(k, StepStatus.ARRIVED if s.arrived else StepStatus.FAILED)
                 continue
             if talks:
+                if self.spec.policy == "milp":
+                    ack = s.make_ack()
+                    if ack is not None:
+                        self.ep.send_ack(ack)
                 self.ep.send_request(s.request(k))
-                s.receive(self._wait_cells(k).cells)
+                # Control traffic, after the request on the same session: the
+                # supporter decides once every seeker said this (requests may be lost).
+                self.clock.done(k, StepStatus.REQUESTED)
+                self._receive_until_supporter_done(k)
+                s.check_supporter(k)
             target = s.next_cell()
             if target is not None:
                 if self.link.move(target):
@@ -216,6 +239,7 @@ class SeekerService(_Service):
             "trajectory": [list(c) for c in s.trajectory],
             "belief": _pack(s.belief.astype(np.int16)), "known": _pack(s.known), "sensed": _pack(s.sensed),
             "received": _pack(s.received),
+            "radio": self.radio.stats(), "duplicates": s.duplicates, "silent_periods": s.silent_periods,
         }
 
 
@@ -225,11 +249,13 @@ class SupporterService(_Service):
     agent = SUPPORTER_AGENT
 
     def __init__(self, spec: RunSpec, bus: Bus, link: VehicleLink, **kw) -> None:
-        super().__init__(spec, bus, link, [keys.all_requests(spec.run_id), keys.all_done(spec.run_id)], **kw)
+        super().__init__(spec, bus, link, [keys.all_requests(spec.run_id), keys.all_acks(spec.run_id),
+                                           keys.all_done(spec.run_id)], **kw)
         self.supporter = Supporter(spec.sc.occ.shape, spec.team.supporter, spec.sc.params, spec.seeker_ids,
                                    spec.exploration, spec.policy, spec.budget_cells if spec.policy == "milp" else None,
-                                   spec.b0)
-        self.ep = SupporterEndpoint(bus, spec.run_id, spec.cell_codec(), spec.map_size,
+                                   spec.b0, reliable=spec.policy == "milp")
+        self.radio = FaultyBus(bus, spec.sc.links or LinkPlan())
+        self.ep = SupporterEndpoint(self.radio, spec.run_id, spec.cell_codec(), spec.map_size,
                                     budget_bits=spec.budget_bits, period_steps=spec.sc.params.T, listen=False,
                                     signing=self.signing)
         self.clock = AgentClock(bus, spec.run_id, SUPPORTER_AGENT, self.ep.codec, self.ep.decoder)
@@ -239,12 +265,14 @@ class SupporterService(_Service):
     def run(self) -> dict:
         sup = self.supporter
         want = {keys.cells_key(self.spec.run_id, sid): 2 for sid in self.spec.seeker_ids}
-        want[self.clock.done_key] = 3  # the clock, the recorder and our own inbox
+        # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
+        want[self.clock.done_key] = 3 + len(self.spec.seeker_ids)
         self._wait_consumers(want)
         observed = -1
         while True:
             tick = self._gather()
             k = tick.step
+            self.radio.set_step(k)
             if k != observed:
                 obs = self._observe(k)
                 observed = k
@@ -256,8 +284,7 @@ class SupporterService(_Service):
                 sup.observe(obs.patch.cells())
             if tick.state != RunState.RUNNING:
                 break
-            requests = self._wait_seekers(k)
-            active = [sid for sid in self.spec.seeker_ids if sid in requests]
+            requests, active = self._wait_seekers(k)
             if active:
                 msgs, _ = sup.step(k, requests, active)
                 for m in msgs:
@@ -280,13 +307,17 @@ class SupporterService(_Service):
                 for v in self.ep.decoder.feed(frame):
                     if isinstance(v, StepTick):
                         return v
-            elif kind in ("request", "done"):
+            elif kind in ("request", "ack", "done"):
                 self._buffer.append((key, frame))
 
-    def _wait_seekers(self, k: int) -> dict[int, PathRequest]:
-        """Until every seeker sent its request of step k or said it is out (ARRIVED/FAILED)."""
+    def _wait_seekers(self, k: int) -> tuple[dict[int, PathRequest], list[int]]:
+        """Until every seeker said it sent its request of step k (REQUESTED) or is out (ARRIVED/FAILED).
+
+        Returns the requests that arrived and the active seekers.
+        """
         requests: dict[int, PathRequest] = {}
         status: dict[int, int] = {}
+        acks: list[CellsAck] = []
         pending = list(self._buffer)
         self._buffer.clear()
         want = set(self.spec.seeker_ids)
@@ -295,16 +326,23 @@ class SupporterService(_Service):
                 kind, ident = keys.parse_key(key)
                 if kind == "request":
                     for r in self.ep.decode_requests(key, frame, k):
-                        requests[r.seeker] = r
+                        if r.seeker not in requests or r.step >= requests[r.seeker].step:
+                            requests[r.seeker] = r
+                elif kind == "ack":
+                    acks.extend(self.ep.decode_acks(key, frame))
                 elif kind == "done" and ident != SUPPORTER_AGENT:
                     for v in self.ep.decoder.feed(frame):
                         if isinstance(v, StepDone) and v.agent == ident and v.step == k and v.status != StepStatus.OK:
                             status[v.agent] = v.status
             pending = []
-            if want <= set(requests) | set(status):
-                return requests
+            if want <= set(status):
+                # A seeker's acks travel before its request: all of them are here now.
+                for a in acks:
+                    self.supporter.ack(a.seeker, a.seq, a.bitmap)
+                active = [sid for sid in self.spec.seeker_ids if status[sid] == StepStatus.REQUESTED]
+                return requests, active
             key, frame = self._next()
-            if keys.parse_key(key)[0] in ("request", "done"):
+            if keys.parse_key(key)[0] in ("request", "ack", "done"):
                 pending.append((key, frame))
 
     def report(self) -> dict:
@@ -314,6 +352,7 @@ class SupporterService(_Service):
             "agent": SUPPORTER_AGENT, "cells_sent": sup.cells_sent, "trajectory": [list(c) for c in sup.trajectory],
             "wire_bytes": sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells")),
             "max_bits_per_period": st["max_bits_per_period"], "budget_refused": st["refused"],
+            "radio": self.radio.stats(), "cells_resent": sup.cells_resent,
         }
 
 
@@ -410,7 +449,7 @@ class ClockService:
                 missing = sorted(set(agents) - set(seen))
                 raise ServiceError(f"clock: no step {step} report from agent(s) {missing} "
                                    f"within {self.timeout_s} s") from None
-            if d.step == step:
+            if d.step == step and d.status != StepStatus.REQUESTED:
                 seen[d.agent] = d.status
         return {a for a, st in seen.items() if a != SUPPORTER_AGENT and st != StepStatus.OK}
 
@@ -443,6 +482,18 @@ class ClockService:
         res.wire_bytes = sup["wire_bytes"] if sup else 0
         res.extra["max_bits_per_period"] = sup["max_bits_per_period"] if sup else 0
         res.extra["budget_refused"] = sup["budget_refused"] if sup else 0
+        link: dict = {}
+        for r in reports.values():
+            for k, v in r.get("radio", {}).items():
+                link[k] = link.get(k, 0) + v
+        link["cells_resent"] = sup["cells_resent"] if sup else 0
+        link["cells_delivered"] = sum(s.cells_received for s in seekers)
+        link["duplicates_ignored"] = sum(reports[sid].get("duplicates", 0) for sid in spec.seeker_ids)
+        link["silent_periods"] = {str(sid): reports[sid]["silent_periods"] for sid in spec.seeker_ids
+                                  if reports[sid].get("silent_periods")}
+        if spec.sc.links is not None and not spec.sc.links.perfect:
+            link["models"] = spec.sc.links.to_json()
+        res.extra["link"] = link
         res.extra["processes"] = True
         if self.rate_hz:
             lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]

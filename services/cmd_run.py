@@ -23,6 +23,41 @@ def _nonneg_int(text: str) -> int:
     return v
 
 
+def _probability(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a probability, got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
+    return v
+
+
+LINK_FLAGS = ("link_loss", "link_delay", "link_dup", "link_reorder", "outage", "link_seed")
+
+
+def link_plan(args: argparse.Namespace, sc: Scenario):
+    """The config's links, with the command line's flags over its default model."""
+    from dataclasses import replace
+
+    from protocol.faults import LinkPlan, parse_outage
+
+    plan = sc.links or LinkPlan()
+    m = plan.default
+    changes = {}
+    for flag, field_ in (("link_loss", "loss"), ("link_delay", "delay"), ("link_dup", "dup"),
+                         ("link_reorder", "reorder")):
+        if getattr(args, flag, None) is not None:
+            changes[field_] = getattr(args, flag)
+    if getattr(args, "outage", None):
+        changes["outages"] = tuple(parse_outage(o) for o in args.outage)
+    if changes:
+        plan = replace(plan, default=replace(m, **changes))
+    if getattr(args, "link_seed", None) is not None:
+        plan = replace(plan, seed=args.link_seed)
+    return plan
+
+
 def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> None:
     """Arguments shared by run, launch and the experiment commands."""
     p.add_argument("--config", default=DEFAULT_CONFIG, help="scenario YAML (default: %(default)s)")
@@ -35,6 +70,14 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
     p.add_argument("--trial", type=_nonneg_int, help="the K-th seeded random team instead of the config's team")
     p.add_argument("--seed", type=_nonneg_int, help="base seed of the random teams (default: the config's)")
     p.add_argument("--map", help="a ROS map_server YAML to use instead of the config's map")
+    f = p.add_argument_group("faulty links", "seeded radio faults on every link (default: the config's links:, "
+                             "else perfect links as the paper assumes)")
+    f.add_argument("--link-loss", type=_probability, metavar="P", help="probability a frame is lost")
+    f.add_argument("--link-delay", type=_nonneg_int, metavar="N", help="steps a frame is delayed")
+    f.add_argument("--link-dup", type=_probability, metavar="P", help="probability a frame arrives twice")
+    f.add_argument("--link-reorder", type=_probability, metavar="P", help="probability a frame is held back a step")
+    f.add_argument("--outage", action="append", metavar="FROM:TO", help="steps FROM..TO lose every frame (repeatable)")
+    f.add_argument("--link-seed", type=_nonneg_int, metavar="S", help="seed of the link faults")
 
 
 def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
@@ -48,6 +91,7 @@ def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     else:
         budget = sc.sim.budget_cells
     team = trial_team(sc, args.trial, args.seed) if args.trial is not None else sc.team
+    sc.links = link_plan(args, sc)
     return sc, team, budget
 
 
@@ -68,7 +112,7 @@ def make_transport(sc: Scenario, framework: str, budget: int | None, team, run_i
     budget_bits = budget * codec.b0 if policy == "milp" else None
     return BusTransport(run_id, list(range(1, len(team.seekers) + 1)), codec, (sc.width, sc.height),
                         budget_bits=budget_bits, period_steps=sc.params.T, on_reject=on_reject,
-                        signing=signing_config())
+                        signing=signing_config(), links=sc.links)
 
 
 def signing_config(key_file: str | None = None):
@@ -136,6 +180,8 @@ def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | 
     res.extra["max_bits_per_period"] = st["max_bits_per_period"]
     res.extra["budget_refused"] = st["refused"]
     res.extra["rejections"] = st["rejections"]
+    if sc.links is not None and not sc.links.perfect:
+        res.extra["link"]["models"] = sc.links.to_json()
     if st["cells_sent"] != res.cells_sent:
         raise RuntimeError(f"bus counted {st['cells_sent']} cells, supporter {res.cells_sent}")
     res.wall_s = round(time.perf_counter() - t0, 4)

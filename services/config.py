@@ -27,7 +27,7 @@ import yaml
 from protocol.errors import ConfigError, UserError
 from services.params import Params
 
-TOP_KEYS = {"map", "params", "team", "sim", "name"}
+TOP_KEYS = {"map", "params", "team", "sim", "name", "links"}
 SIM_KEYS = {"max_steps", "budget_cells", "trial_min_distance", "seed"}
 
 FRAMEWORKS = {
@@ -67,6 +67,8 @@ class Scenario:
     sim: SimSettings
     config_path: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
+    links: Any = None
+    """protocol.faults.LinkPlan: the radio's faults (none by default: the paper's perfect links)."""
 
     @property
     def width(self) -> int:
@@ -199,6 +201,9 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
             raise ConfigError(f"sim.budget_cells: must be an integer >= 0 (got {sim.budget_cells!r})")
         if not isinstance(sim.seed, int) or isinstance(sim.seed, bool) or sim.seed < 0:
             raise ConfigError(f"sim.seed: must be an integer >= 0 (got {sim.seed!r})")
+        from protocol.faults import link_plan_from_mapping
+
+        links = link_plan_from_mapping(data.get("links"))
         if "team" not in data:
             raise ConfigError("team: missing (supporter and seekers, 1-indexed)")
         sup, seekers = parse_team(data["team"])
@@ -208,7 +213,7 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     name = data.get("name") or path.stem
-    return Scenario(str(name), map_path, occ.astype(np.int16), params, team, sim, path, data)
+    return Scenario(str(name), map_path, occ.astype(np.int16), params, team, sim, path, data, links)
 
 
 def trial_team(sc: Scenario, trial: int, seed: int | None = None) -> Team:

@@ -50,12 +50,23 @@ class Params:
     """b_min = b_min_scale * eps * B / |R| (the paper: 1)."""
     b0_bits: int | None = None
     """Bits per transmitted cell; None = occupancy bits + 2 x coordinate bits."""
+    # --- reliable delivery over faulty links (not in the paper, which assumes none) ---
+    ack_timeout: int = 3
+    """Steps after which the supporter takes an unacknowledged map-cell message for
+    lost and returns its cells to the candidates (MILP only)."""
+    request_max_age: int = 3
+    """The supporter acts on a seeker's newest path request up to this many steps
+    old (a late or lost request leaves it the previous one)."""
+    silence_steps: int = 3
+    """Steps without any message from the supporter after which a seeker deems it
+    silent (it carries on uninformed, and says so in its report)."""
 
     def validate(self) -> "Params":
         def bad(name: str, why: str) -> ConfigError:
             return ConfigError(f"params.{name}: {why} (got {getattr(self, name)!r})")
 
-        for name in ("phi_min", "phi_max", "phi_obs", "phi_u", "m", "n_s", "n_h", "T"):
+        for name in ("phi_min", "phi_max", "phi_obs", "phi_u", "m", "n_s", "n_h", "T", "ack_timeout",
+                     "silence_steps", "request_max_age"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool):
                 raise bad(name, "must be an integer")
@@ -79,6 +90,11 @@ class Params:
                 raise bad(name, "must be a positive odd integer (a window centred on the agent)")
         if self.T < 1:
             raise bad("T", "must be >= 1 step")
+        for name in ("ack_timeout", "silence_steps"):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1 step")
+        if self.request_max_age < 0:
+            raise bad("request_max_age", "must be >= 0 steps")
         for name in ("w1", "w2", "alpha", "b_min_scale"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")

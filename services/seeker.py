@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import Cell, CellValue, PathRequest
+from protocol.messages import Cell, CellsAck, CellValue, MapCells, PathRequest
 from services.params import Params
 from services.planning import plan_seeker, seeker_step_costs
 
@@ -73,6 +73,13 @@ class Seeker:
         self.received = np.zeros(self.shape, dtype=bool)
         self.trajectory = [self.start]
 
+    received_seqs: set[int] = field(init=False, default_factory=set, repr=False)
+    duplicates: int = field(init=False, default=0)
+    _acked_upto: int = field(init=False, default=-1, repr=False)
+    _acked_count: int = field(init=False, default=0, repr=False)
+    last_heard: int | None = field(init=False, default=None)
+    silent: bool = field(init=False, default=False)
+    silent_periods: list[list[int]] = field(init=False, default_factory=list)
     failed: bool = field(init=False, default=False)
     """Gave up: its belief holds no path to the goal (permanent, see check_status)."""
 
@@ -118,6 +125,52 @@ class Seeker:
         cells = list(cells)
         self.cells_received += len(cells)
         self._merge(cells, self.received)
+
+    def receive_message(self, msg: MapCells, step: int) -> None:
+        """A map-cell message from the supporter: idempotent under duplication and reordering.
+
+        Every message (an empty one too) shows the supporter is alive. Cells
+        count once per message seq; a duplicate is ignored, a late one merged
+        (its values are the truth, so merging is idempotent).
+        """
+        self.heard(step)
+        if not msg.cells:
+            return
+        if msg.seq in self.received_seqs:
+            self.duplicates += 1
+            return
+        self.received_seqs.add(msg.seq)
+        self.receive(msg.cells)
+
+    def heard(self, step: int) -> None:
+        if self.silent:
+            self.silent = False
+            self.silent_periods[-1][1] = step - 1
+        self.last_heard = step
+
+    def check_supporter(self, step: int) -> None:
+        """Deem the supporter silent after ``silence_steps`` steps without a message from it."""
+        since = self.last_heard if self.last_heard is not None else -1
+        if not self.silent and step - since > self.params.silence_steps:
+            self.silent = True
+            self.silent_periods.append([since + 1, step])
+        elif self.silent:
+            self.silent_periods[-1][1] = step
+
+    def make_ack(self) -> CellsAck | None:
+        """An ack of the newest message and the 32 before it, when something new arrived."""
+        if not self.received_seqs:
+            return None
+        newest = max(self.received_seqs)
+        if newest <= self._acked_upto and len(self.received_seqs) == self._acked_count:
+            return None
+        bitmap = 0
+        for i in range(32):
+            if newest - 1 - i in self.received_seqs:
+                bitmap |= 1 << i
+        self._acked_upto = newest
+        self._acked_count = len(self.received_seqs)
+        return CellsAck(self.sid, newest & 0xFFFF, bitmap)
 
     def plan(self) -> Plan:
         """The estimated optimal path pi_hat (eq. 4 on the belief), with eps and rho."""

@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from protocol.messages import Cell, MapCells, PathRequest
+from protocol.messages import Cell, CellsAck, MapCells, PathRequest
 from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
 from services.seeker import Seeker
 from services.supporter import Supporter
@@ -44,6 +44,9 @@ class Transport(Protocol):
     def collect_requests(self, step: int) -> dict[int, PathRequest]: ...
     def send_cells(self, msg: MapCells) -> None: ...
     def collect_cells(self, seeker: int, step: int) -> list[MapCells]: ...
+    def send_ack(self, ack: CellsAck) -> None: ...
+    def collect_acks(self, step: int) -> list[CellsAck]: ...
+    def set_step(self, step: int) -> None: ...
 
 
 class DirectTransport:
@@ -52,6 +55,7 @@ class DirectTransport:
     def __init__(self) -> None:
         self._requests: dict[int, PathRequest] = {}
         self._cells: dict[int, list[MapCells]] = {}
+        self._acks: list[CellsAck] = []
 
     def send_request(self, req: PathRequest) -> None:
         self._requests[req.seeker] = req
@@ -65,6 +69,16 @@ class DirectTransport:
 
     def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
         return self._cells.pop(seeker, [])
+
+    def send_ack(self, ack: CellsAck) -> None:
+        self._acks.append(ack)
+
+    def collect_acks(self, step: int) -> list[CellsAck]:
+        out, self._acks = self._acks, []
+        return out
+
+    def set_step(self, step: int) -> None:
+        pass
 
 
 @dataclass
@@ -156,10 +170,11 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
     seekers = [Seeker(i, s, g, shape, p) for i, (s, g) in enumerate(team.seekers, 1)]
     budget = budget_cells if policy == "milp" else None
     supporter = Supporter(shape, team.supporter, p, [s.sid for s in seekers], exploration, policy,
-                          budget, b0) if policy != "none" else None
+                          budget, b0, reliable=policy == "milp") if policy != "none" else None
     steps_taken = {s.sid: 0 for s in seekers}
     step = 0
     for step in range(sc.max_steps + 1):
+        transport.set_step(step)  # frames the links held back are due now
         # 1. sense
         if supporter is not None:
             supporter.observe(world.sense(SUPPORTER_ID, step, supporter.pos, p.n_h).cells())
@@ -174,20 +189,27 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
         active = [s for s in seekers if s.active]
         if not active or step == sc.max_steps:
             break
-        # 3. request
+        # 3. request (with the ack of what arrived so far, MILP's reliable delivery)
         if supporter is not None:
             for s in active:
+                if policy == "milp":
+                    ack = s.make_ack()
+                    if ack is not None:
+                        transport.send_ack(ack)
                 transport.send_request(s.request(step))
         # 4. support
         if supporter is not None:
             requests = transport.collect_requests(step)
+            for ack in transport.collect_acks(step):
+                supporter.ack(ack.seeker, ack.seq, ack.bitmap)
             msgs, report = supporter.step(step, requests, [s.sid for s in active])
             for m in msgs:
                 transport.send_cells(m)
             # 5. receive
             for s in active:
                 for m in transport.collect_cells(s.sid, step):
-                    s.receive(m.cells)
+                    s.receive_message(m, step)
+                s.check_supporter(step)
         # 6. move
         for s in active:
             target = s.next_cell()
@@ -214,6 +236,14 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
                      s.belief.copy(), s.known.copy())
         for s in seekers
     ]
-    return RunResult(framework, budget, b0, sc.name, trial, results,
-                     supporter.cells_sent if supporter else 0, step,
-                     list(supporter.trajectory) if supporter else [team.supporter])
+    res = RunResult(framework, budget, b0, sc.name, trial, results,
+                    supporter.cells_sent if supporter else 0, step,
+                    list(supporter.trajectory) if supporter else [team.supporter])
+    res.extra["link"] = {
+        **(transport.link_stats() if hasattr(transport, "link_stats") else {}),
+        "cells_resent": supporter.cells_resent if supporter else 0,
+        "cells_delivered": sum(s.cells_received for s in seekers),
+        "duplicates_ignored": sum(s.duplicates for s in seekers),
+        "silent_periods": {str(s.sid): s.silent_periods for s in seekers if s.silent_periods},
+    }
+    return res

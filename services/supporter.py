@@ -51,7 +51,18 @@ class Supporter:
     cells_sent_to: dict[int, int] = field(init=False)
     last_observation: list[CellValue] = field(init=False, default_factory=list)
     nav: ExplorationState = field(init=False, repr=False)
+    reliable: bool = False
+    """MILP only: T^s records only what a seeker acknowledged; unacknowledged cells
+    return to the candidates after ``params.ack_timeout`` steps. On a perfect link
+    the ack of step t arrives before the decision of step t + 1, so this changes
+    nothing against the paper."""
+    cells_resent: int = field(init=False, default=0)
     _seq: dict[int, int] = field(init=False, repr=False)
+    _last_request: dict[int, PathRequest] = field(init=False, repr=False)
+    _inflight: dict[int, dict[int, tuple[int, list[Cell]]]] = field(init=False, repr=False)
+    _expired: dict[int, dict[int, list[Cell]]] = field(init=False, repr=False)
+    _pending: dict[int, np.ndarray] = field(init=False, repr=False)
+    _returned: dict[int, np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.exploration not in EXPLORATIONS:
@@ -67,6 +78,11 @@ class Supporter:
         self.sent = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
         self.cells_sent_to = {sid: 0 for sid in self.seeker_ids}
         self._seq = {sid: 0 for sid in self.seeker_ids}
+        self._last_request = {}
+        self._inflight = {sid: {} for sid in self.seeker_ids}
+        self._expired = {sid: {} for sid in self.seeker_ids}
+        self._pending = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
+        self._returned = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
         self.trajectory = [self.start]
         self.nav = ExplorationState(w, h, self.params.n_h, self.params.lambda1)
 
@@ -80,6 +96,39 @@ class Supporter:
             obs.append((o, x, y))
         self.last_observation = obs
 
+    # -- acknowledgments --------------------------------------------------
+    def ack(self, sid: int, seq: int, bitmap: int) -> None:
+        """A seeker's CellsAck: message ``seq`` and ``seq - 1 - i`` for each bit i arrived.
+
+        Their cells enter X_T (so T^s, eq. 12) — late acks of messages already
+        given up on too: T^s records exactly what the seeker has.
+        """
+        if sid not in self._inflight:
+            return
+        seqs = [seq] + [(seq - 1 - i) & 0xFFFF for i in range(32) if bitmap >> i & 1]
+        for s in seqs:
+            cells = self._inflight[sid].pop(s, (None, None))[1]
+            if cells is None:
+                cells = self._expired[sid].pop(s, None)
+            for x, y in cells or ():
+                self.sent[sid][y, x] = True
+                self._pending[sid][y, x] = False
+                self._returned[sid][y, x] = False
+
+    def _expire(self, sid: int, step: int) -> None:
+        """Messages unacknowledged for ack_timeout steps are taken for lost: their cells return."""
+        for s, (sent_at, cells) in list(self._inflight[sid].items()):
+            if step - sent_at >= self.params.ack_timeout:
+                del self._inflight[sid][s]
+                expired = self._expired[sid]
+                expired[s] = cells
+                while len(expired) > 64:  # an ack never reaches further back than 33 messages
+                    expired.pop(next(iter(expired)))
+                for x, y in cells:
+                    if not self.sent[sid][y, x]:
+                        self._pending[sid][y, x] = False
+                        self._returned[sid][y, x] = True
+
     # -- one step -------------------------------------------------------
     def step(self, step: int, requests: Mapping[int, PathRequest], active: Sequence[int]) -> tuple[list[MapCells], StepReport]:
         """Decide where to fly next and what to send this step.
@@ -88,6 +137,13 @@ class Supporter:
         sent one; ``active`` lists the seekers that have not reached their goal.
         """
         report = StepReport(step)
+        # The newest request of each seeker (a radio may delay, reorder or lose them).
+        for sid, req in requests.items():
+            last = self._last_request.get(sid)
+            if last is None or req.step >= last.step:
+                self._last_request[sid] = req
+        requests = {sid: r for sid, r in self._last_request.items()
+                    if sid in active and step - r.step <= self.params.request_max_age}
         self._decide_motion(requests, active, report)
         out: list[MapCells] = []
         if self.policy == "fi":
@@ -146,11 +202,15 @@ class Supporter:
         epsilons = []
         for sid in sids:
             req = requests[sid]
+            if self.reliable:
+                self._expire(sid, step)
             # Upsilon^s: the way-points the supporter has explored (footnote of eq. 13)
             upsilon = [q for q in req.waypoints if self.known[q[1], q[0]]]
             roi = region_of_interest(self.shape, upsilon, p.alpha, p.beta, p.sigma, p.roi_weight_order)
             t_prev = transfer_map(self.sent[sid], self.occ, p.phi_u)
             voi = value_of_information(roi, t_prev, self.occ, self.known)
+            if self.reliable:
+                voi[self._pending[sid]] = 0.0  # in flight: neither informative nor a candidate
             vois[sid] = voi
             counts.append(int(np.count_nonzero(informative_mask(voi))))
             epsilons.append(float(req.epsilon))
@@ -166,9 +226,19 @@ class Supporter:
                 continue
             chosen = select_cells(vois[sid], int(b))
             cells = [(int(self.occ[y, x]), x, y) for (x, y) in chosen]
-            for _, x, y in cells:
-                self.sent[sid][y, x] = True  # X_T(t) = X_T(t-1) U X(t)
-            out.append(self._message(sid, step, cells))
+            msg = self._message(sid, step, cells)
+            if self.reliable:
+                returned = self._returned[sid]
+                for x, y in chosen:
+                    self._pending[sid][y, x] = True
+                    if returned[y, x]:
+                        self.cells_resent += 1
+                        returned[y, x] = False
+                self._inflight[sid][msg.seq] = (step, list(chosen))
+            else:
+                for x, y in chosen:
+                    self.sent[sid][y, x] = True  # X_T(t) = X_T(t-1) U X(t)
+            out.append(msg)
         return out
 
     # -- motion ---------------------------------------------------------

@@ -32,6 +32,9 @@
       <entry name="FLYSEND_STEP_STATUS_FAILED" value="2">
         <description>The agent cannot go on (for example: no path to its goal).</description>
       </entry>
+      <entry name="FLYSEND_STEP_STATUS_REQUESTED" value="3">
+        <description>Not the end of the step: a seeker has sent its path request of the step (which the radio may lose), so the supporter may decide once every seeker has said so.</description>
+      </entry>
     </enum>
   </enums>
   <messages>

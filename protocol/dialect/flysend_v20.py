@@ -379,8 +379,10 @@ FLYSEND_STEP_STATUS_ARRIVED = 1
 enums["FLYSEND_STEP_STATUS"][1] = EnumEntry("FLYSEND_STEP_STATUS_ARRIVED", """The agent has reached its goal.""")
 FLYSEND_STEP_STATUS_FAILED = 2
 enums["FLYSEND_STEP_STATUS"][2] = EnumEntry("FLYSEND_STEP_STATUS_FAILED", """The agent cannot go on (for example: no path to its goal).""")
-FLYSEND_STEP_STATUS_ENUM_END = 3
-enums["FLYSEND_STEP_STATUS"][3] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
+FLYSEND_STEP_STATUS_REQUESTED = 3
+enums["FLYSEND_STEP_STATUS"][3] = EnumEntry("FLYSEND_STEP_STATUS_REQUESTED", """Not the end of the step: a seeker has sent its path request of the step (which the radio may lose), so the supporter may decide once every seeker has said so.""")
+FLYSEND_STEP_STATUS_ENUM_END = 4
+enums["FLYSEND_STEP_STATUS"][4] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
