@@ -175,6 +175,7 @@ def _parse(key: str) -> tuple[str, str, int | None]:
     raise ValueError(f"not a flysend key: {key!r}")
 
 
+@lru_cache(maxsize=4096)
 def check_key(key: str) -> str:
     """Return ``key`` if it is a concrete key (publishable), else raise ``ValueError``."""
     chunks = _chunks(key)
@@ -210,6 +211,7 @@ def _chunks(keyexpr: str) -> list[str]:
     return chunks
 
 
+@lru_cache(maxsize=8192)
 def key_matches(keyexpr: str, key: str) -> bool:
     """Whether the concrete ``key`` matches the key expression ``keyexpr``.
 
