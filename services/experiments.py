@@ -63,7 +63,7 @@ DEFAULT_TABLE_BUDGET = 27
 CODE_PACKAGES = ("services", "protocol", "sim_vehicles")
 # Presentation only: changing how results are drawn must not rerun the simulations.
 PRESENTATION_FILES = frozenset({"services/report.py", "services/cmd_sweep.py"})
-CODE_SUFFIXES = (".py", ".xml")
+CODE_SUFFIXES = (".py", ".xml", ".c", ".h", ".pyx")  # sources, not build products
 BLAS_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 STORE_FORMAT = 1
 
