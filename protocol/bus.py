@@ -9,10 +9,12 @@ same keys between processes and hosts. Both pass the contract suite in
 Semantics both implementations keep:
 
 * ``publish(key, frame)`` sends to every open subscription whose key
-  expression matches ``key`` (Zenoh semantics for ``*`` and ``**``); frames from
-  one publisher arrive in publish order; nothing is dropped.
+  expression matches ``key`` (Zenoh semantics for ``*`` and ``**``); frames
+  from one bus arrive in the order it published them, across keys; nothing is
+  dropped. Frames from different buses (processes) have no common order.
 * ``subscribe(keyexpr)`` returns a :class:`Subscription`, a thread-safe queue
-  of ``(key, frame)`` pairs. Frames published before the subscription was
+  of ``(key, frame)`` pairs; given several key expressions it receives each
+  frame once, even where they overlap. Frames published before the subscription was
   matched are not delivered: publishers that must not lose their first frames
   call :meth:`Bus.wait_for_subscribers` first.
 * ``close()`` (or leaving the ``with`` block) closes every subscription.
