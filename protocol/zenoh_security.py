@@ -10,10 +10,10 @@ subjects of its ``access_control`` rules, derived here from
 =========  ==========================================  =============================================
 agent      may put                                     may subscribe to / receive
 =========  ==========================================  =============================================
-seeker k   ``seeker/k/request``, ``clock/done/k``,     ``seeker/k/cells``, ``clock/tick``
-           ``report/k``
-supporter  ``seeker/j/cells`` (every seeker j),        ``seeker/*/request``, ``clock/done/*``,
-           ``clock/done/0``, ``report/0``              ``clock/tick``
+seeker k   ``seeker/k/request``, ``seeker/k/ack``,     ``seeker/k/cells``, ``clock/done/0`` (the
+           ``clock/done/k``, ``report/k``              supporter's step barrier), ``clock/tick``
+supporter  ``seeker/j/cells`` (every seeker j),        ``seeker/*/request``, ``seeker/*/ack``,
+           ``clock/done/0``, ``report/0``              ``clock/done/*``, ``clock/tick``
 clock      ``clock/tick``                              ``**`` (the recorder)
 =========  ==========================================  =============================================
 
@@ -70,7 +70,9 @@ def _token(keyexpr: str) -> str:
 def agent_grants(run_id: str, seekers: int | Iterable[int]) -> dict[str, dict[str, list[str]]]:
     """Who may do what: certificate name -> ``{"put": […], "subscribe": […]}`` key expressions.
 
-    ``seekers``: their number (ids 1..n) or the ids themselves. ``put`` lists
+    This mirrors what ``services/agents.py`` publishes and subscribes to
+    (tests/test_zenoh_security.py runs a whole lockstep run through the rules
+    to catch drift). ``seekers``: their number (ids 1..n) or the ids themselves. ``put`` lists
     the keys the agent may publish; ``subscribe`` the key expressions it may
     declare subscribers on (and so receive samples from).
     """
@@ -81,13 +83,15 @@ def agent_grants(run_id: str, seekers: int | Iterable[int]) -> dict[str, dict[st
         SUPPORTER: {
             "put": [keys.cells_key(run_id, k) for k in ids]
             + [keys.done_key(run_id, SUPPORTER_AGENT), keys.report_key(run_id, SUPPORTER_AGENT)],
-            "subscribe": [keys.all_requests(run_id), keys.all_done(run_id), keys.tick_key(run_id)],
+            "subscribe": [keys.all_requests(run_id), keys.all_acks(run_id), keys.all_done(run_id),
+                          keys.tick_key(run_id)],
         },
     }
     for k in ids:
         grants[seeker_name(k)] = {
-            "put": [keys.request_key(run_id, k), keys.done_key(run_id, k), keys.report_key(run_id, k)],
-            "subscribe": [keys.cells_key(run_id, k), keys.tick_key(run_id)],
+            "put": [keys.request_key(run_id, k), keys.ack_key(run_id, k), keys.done_key(run_id, k),
+                    keys.report_key(run_id, k)],
+            "subscribe": [keys.cells_key(run_id, k), keys.done_key(run_id, SUPPORTER_AGENT), keys.tick_key(run_id)],
         }
     return grants
 
