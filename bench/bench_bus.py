@@ -142,7 +142,7 @@ def bench_topology(topology: str, payloads: list[int], frames: int, pings: int) 
 
 def run(payloads=(64, 255), frames: int = 10_000, pings: int = 2000, topologies=("peer", "router")) -> dict:
     """Every measurement, plus what machine it ran on."""
-    import zenoh
+    from importlib.metadata import version
 
     results = [r for t in topologies for r in bench_topology(t, list(payloads), frames, pings)]
     return {
@@ -150,7 +150,7 @@ def run(payloads=(64, 255), frames: int = 10_000, pings: int = 2000, topologies=
             "python": platform.python_version(),
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
-            "zenoh": getattr(zenoh, "__version__", "unknown"),
+            "eclipse-zenoh": version("eclipse-zenoh"),
         },
         "results": results,
     }
