@@ -361,3 +361,27 @@ def test_a_whole_run_through_the_acl_router_equals_the_simulator(zbus, tls_dir, 
     finally:
         net.close()
     same(ref, got)
+
+
+def test_the_zenohd_router_config_enforces_the_same_rules(zbus, tls_dir, tmp_path, run_id):
+    """The file shipped for zenohd (here loaded by a Python router) gives TLS + the ACL."""
+    import zenoh
+
+    port = free_tcp_port()
+    f = tmp_path / "router.json5"
+    f.write_text(render_router_config(run_id, SEEKERS, cert_dir=str(tls_dir), listen=(f"tls/127.0.0.1:{port}",)))
+    router = zbus.ZenohBus(ZenohEndpoint(mode="router"), config=zenoh.Config.from_file(str(f)))
+    buses = [router]
+    try:
+        sup, s1 = (zbus.ZenohBus(ZenohEndpoint.tls_client(port, tls_dir, n)) for n in ("supporter", "seeker1"))
+        buses += [sup, s1]
+        requests = sup.subscribe(keys.all_requests(run_id))
+        s1.wait_for_subscribers(keys.request_key(run_id, 1), 1, TIMEOUT)
+        s1.publish(keys.request_key(run_id, 2), b"forged")
+        s1.publish(keys.request_key(run_id, 1), b"mine")
+        _only(requests, (keys.request_key(run_id, 1), b"mine"))
+        with pytest.raises(zbus.ZenohOpenError):
+            zbus.ZenohBus(ZenohEndpoint.client(port))
+    finally:
+        for b in reversed(buses):
+            b.close()
