@@ -107,7 +107,7 @@ def generate(directory: str | Path, seekers: int, *, router_hosts: tuple[str, ..
     openssl = openssl_binary()
     if openssl is None:
         raise UserError("openssl not found on PATH: it is needed to generate the test certificates")
-    d = Path(directory)
+    d = Path(directory).resolve()  # openssl runs in a temporary directory
     d.mkdir(parents=True, exist_ok=True)
     if (d / "ca.pem").exists() and not overwrite:
         raise ConfigError(f"{d / 'ca.pem'} already exists (pass --overwrite to replace every certificate)")

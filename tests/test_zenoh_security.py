@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -175,8 +177,6 @@ def test_zenoh_accepts_the_generated_configs(tls_dir, tmp_path):
 
 def test_docker_router_config_is_generated(tmp_path):
     """docker/zenoh-tls/router.json5 is the generated config of the compose run (run, 3 seekers)."""
-    from pathlib import Path
-
     shipped = Path(__file__).resolve().parents[1] / "docker" / "zenoh-tls" / "router.json5"
     assert shipped.read_text() == render_router_config("run", 3)
     body = "\n".join(line for line in shipped.read_text().splitlines() if not line.startswith("//"))
@@ -249,8 +249,11 @@ def test_certificates_name_their_agent_and_chain_to_the_ca(tls_dir):
 
 
 def test_cert_command_line(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "protocol.certs", str(tmp_path / "c"), "--seekers", "1"],
-                         capture_output=True, text=True)
+    import protocol
+
+    env = dict(os.environ, PYTHONPATH=str(Path(protocol.__file__).resolve().parents[1]))
+    out = subprocess.run([sys.executable, "-m", "protocol.certs", "c", "--seekers", "1"],  # relative to cwd
+                         capture_output=True, text=True, cwd=tmp_path, env=env)
     assert out.returncode == 0, out.stderr
     assert sorted(f.name for f in (tmp_path / "c").iterdir()) == sorted(
         ["ca.pem"] + [f"{n}.{ext}" for n in ("router", "clock", "supporter", "seeker1") for ext in ("pem", "key")])
