@@ -266,8 +266,6 @@ def test_cert_command_line(tmp_path):
 
 def test_clients_without_a_valid_certificate_cannot_connect(zbus, net, tls_dir, tmp_path):
     no_cert = ZenohEndpoint(mode="client", connect=(f"tls/127.0.0.1:{net.port}",))  # TLS, but no client cert
-    import zenoh
-
     cfg = no_cert.to_config()
     cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(tls_dir / "ca.pem")))
     with pytest.raises(zbus.ZenohOpenError, match="cannot open Zenoh session"):
@@ -277,7 +275,6 @@ def test_clients_without_a_valid_certificate_cannot_connect(zbus, net, tls_dir, 
     with pytest.raises(zbus.ZenohOpenError):  # a certificate from another CA
         zbus.ZenohBus(ZenohEndpoint(mode="client", connect=(f"tls/127.0.0.1:{net.port}",),
                                     tls_dir=str(tls_dir / "rogue"), tls_name="seeker1"))
-    assert isinstance(zenoh.Config(), zenoh.Config)
     net.client("seeker1").close()  # and the genuine certificate connects
 
 
