@@ -326,7 +326,7 @@ def to_markdown(doc: dict) -> str:
     lines = [f"Measured with `flysend bench{' --quick' if doc['quick'] else ''}` on {m['cores']} cores "
              f"({m['machine']}, {m['system']}), Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, "
              f"highspy {m['highspy']}; compiled A*: {'yes' if m['compiled_astar'] else 'NO'}.", "",
-             "**Wall time per trial** (s, mean over trials; config budget, no wire log)", "",
+             "**Wall time per run** (s: one trial of one framework, mean over trials; config budget, no wire log)", "",
              "| map | " + " | ".join(FRAMEWORKS) + " |", "|---|" + "---:|" * len(FRAMEWORKS)]
     for config, row in doc["frameworks"].items():
         lines.append(f"| {config} | " + " | ".join(f"{row[fw]['mean_s']:.3f}" for fw in FRAMEWORKS) + " |")
