@@ -116,8 +116,8 @@ class SupporterEndpoint(_Endpoint):
                 if isinstance(v, PathRequest) and v.seeker == sid and v.step <= step]
 
     def send_cells(self, msg: MapCells) -> None:
-        for frame in self.codec.encode(msg):
-            self.gate.publish(keys.cells_key(self.run, msg.seeker), frame)
+        # All parts of a message or none: the budget never cuts a message short.
+        self.gate.publish_many(keys.cells_key(self.run, msg.seeker), self.codec.encode(msg))
 
 
 class ClockEndpoint:

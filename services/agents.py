@@ -148,6 +148,7 @@ class SeekerService(_Service):
         self.clock = AgentClock(bus, spec.run_id, sid, self.ep.codec, self.tick_decoder)
         self.steps = 0
         self._pending: tuple[int, int] | None = None
+        self._early: list[tuple[str, bytes]] = []
 
     def _receive_until_supporter_done(self, step: int) -> None:
         """Merge every map-cell message that arrives until the supporter reports step ``step`` done.
@@ -158,7 +159,7 @@ class SeekerService(_Service):
         """
         s = self.seeker
         while True:
-            key, frame = self._next()
+            key, frame = self._early.pop(0) if self._early else self._next()
             kind, ident = keys.parse_key(key)
             if key == self.ep.cells_key:
                 for m in self.ep.decode_cells(key, frame):
@@ -172,6 +173,9 @@ class SeekerService(_Service):
         while True:
             key, frame = self._next()
             if keys.parse_key(key)[0] != "tick":
+                # The supporter may already be in the next step (its delayed
+                # frames leave at its tick): keep them for this step's receive.
+                self._early.append((key, frame))
                 continue
             for v in self.tick_decoder.feed(frame):
                 if isinstance(v, StepTick):

@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "services.cmd_run",
     "services.launch_plan",
     "services.cmd_service",
+    "services.cmd_sweep",
     "sim_vehicles.sitl",
     "protocol.logcli",
 ]

@@ -157,10 +157,14 @@ def scenario_argv(args: argparse.Namespace, *, framework: bool = True) -> list[s
     if framework:
         out += ["--framework", args.framework]
     for flag, attr in (("--budget-cells", "budget_cells"), ("--budget-bits", "budget_bits"),
-                       ("--trial", "trial"), ("--seed", "seed"), ("--map", "map")):
+                       ("--trial", "trial"), ("--seed", "seed"), ("--map", "map"),
+                       ("--link-loss", "link_loss"), ("--link-delay", "link_delay"), ("--link-dup", "link_dup"),
+                       ("--link-reorder", "link_reorder"), ("--link-seed", "link_seed")):
         value = getattr(args, attr, None)
         if value is not None:
             out += [flag, str(value)]
+    for window in getattr(args, "outage", None) or ():
+        out += ["--outage", str(window)]
     return out
 
 

@@ -55,8 +55,8 @@ class Params:
     """Steps after which the supporter takes an unacknowledged map-cell message for
     lost and returns its cells to the candidates (MILP only)."""
     request_max_age: int = 3
-    """The supporter acts on a seeker's newest path request up to this many steps
-    old (a late or lost request leaves it the previous one)."""
+    """The supporter acts on a seeker's newest path request for up to this many
+    steps after it arrived (a lost request leaves it the previous one)."""
     silence_steps: int = 3
     """Steps without any message from the supporter after which a seeker deems it
     silent (it carries on uninformed, and says so in its report)."""

@@ -58,7 +58,7 @@ class Supporter:
     nothing against the paper."""
     cells_resent: int = field(init=False, default=0)
     _seq: dict[int, int] = field(init=False, repr=False)
-    _last_request: dict[int, PathRequest] = field(init=False, repr=False)
+    _last_request: dict[int, tuple[int, PathRequest]] = field(init=False, repr=False)
     _inflight: dict[int, dict[int, tuple[int, list[Cell]]]] = field(init=False, repr=False)
     _expired: dict[int, dict[int, list[Cell]]] = field(init=False, repr=False)
     _pending: dict[int, np.ndarray] = field(init=False, repr=False)
@@ -137,13 +137,14 @@ class Supporter:
         sent one; ``active`` lists the seekers that have not reached their goal.
         """
         report = StepReport(step)
-        # The newest request of each seeker (a radio may delay, reorder or lose them).
+        # The newest request of each seeker (a radio may delay, reorder or lose
+        # them), used for up to request_max_age steps after it arrived.
         for sid, req in requests.items():
             last = self._last_request.get(sid)
-            if last is None or req.step >= last.step:
-                self._last_request[sid] = req
-        requests = {sid: r for sid, r in self._last_request.items()
-                    if sid in active and step - r.step <= self.params.request_max_age}
+            if last is None or req.step >= last[1].step:
+                self._last_request[sid] = (step, req)
+        requests = {sid: r for sid, (got, r) in self._last_request.items()
+                    if sid in active and step - got <= self.params.request_max_age}
         self._decide_motion(requests, active, report)
         out: list[MapCells] = []
         if self.policy == "fi":

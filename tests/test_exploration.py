@@ -187,9 +187,11 @@ def test_follow_default_never_leaves_the_lawnmower_path(w, h, n_h, data):
     # the first default way-point reached is where it joins; from there on,
     # every cell is the next cell of the periodic default path
     first = next(i for i, c in enumerate(flown) if c in wps)
-    k = s.cycle_wp_index[wps.index(flown[first])]
     rest = flown[first:]
-    assert rest == [s.cycle[(k + i) % n] for i in range(len(rest))]
+    # A cell can stand twice in the cycle (the closing leg may cross a lane end),
+    # so any of its positions may be where the supporter joined.
+    starts = [k for k in range(n) if s.cycle[k] == flown[first]]
+    assert any(rest == [s.cycle[(k + i) % n] for i in range(len(rest))] for k in starts)
     assert len(rest) >= n  # at least one whole period on the default path
 
 

@@ -123,7 +123,7 @@ def milp_runs(draw):
 def test_milp_budget_no_resend_only_explored_top_voi(run, exploration):
     occ, r, budget, steps = run
     h, w = occ.shape
-    p = Params(n_h=3)
+    p = Params(n_h=3, request_max_age=0)  # only this step's requests count
     sup = Supporter((h, w), (0, 0), p, list(range(1, r + 1)), exploration, "milp", budget)
     sent = {sid: np.zeros((h, w), dtype=bool) for sid in range(1, r + 1)}
     total = 0
