@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "services.launch_plan",
     "services.cmd_service",
     "services.cmd_sweep",
+    "services.cmd_loss",
     "sim_vehicles.sitl",
     "protocol.logcli",
 ]

@@ -208,7 +208,10 @@ def scenario_fingerprint(sc, code: str | None = None) -> dict:
     return {"format": STORE_FORMAT,
             "config": _sha(cfg.read_bytes()) if cfg is not None and cfg.is_file() else "none",
             "map": map_digest(Path(sc.map_path)),
-            "code": code or code_version()}
+            "code": code or code_version(),
+            # faulty links change results without changing the config file
+            "links": sc.links.to_json() if getattr(sc, "links", None) is not None and not sc.links.perfect
+            else None}
 
 
 def run_key(fingerprint: dict, spec: RunSpec) -> str:
