@@ -78,3 +78,82 @@ class BusTransport:
 
     def close(self) -> None:
         self.bus.close()
+
+
+class _NullBus:
+    """Swallows frames (the counting transport meters them, nobody receives them)."""
+
+    def publish(self, key: str, frame: bytes) -> None:
+        pass
+
+    def subscribe(self, keyexpr):  # pragma: no cover - never used
+        raise NotImplementedError
+
+    def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class CountingTransport:
+    """For sweeps on perfect links: values handed over directly, map cells still metered as frames.
+
+    Every map-cell message is encoded by the supporter's real codec and goes
+    through the real budget gate (which refuses an over-budget message), so
+    ``wire_bytes``, ``bits_sent`` and ``max_bits_per_period`` are those of a
+    :class:`BusTransport` run; nothing is decoded, which is where the time goes.
+    Results equal a BusTransport run's on a perfect link (tests compare).
+    """
+
+    def __init__(self, run: str, seekers: list[int], cell_codec: CellCodec, map_size: tuple[int, int], *,
+                 budget_bits: int | None, period_steps: int = 1, **_ignored) -> None:
+        from protocol.budget import BudgetGate
+        from protocol.codec import Codec
+        from protocol.dialect import flysend
+        from protocol.ids import COMPANION_COMPID, SUPPORTER_AGENT, agent_sysid
+
+        self.run = run
+        self.codec = Codec(flysend, agent_sysid(SUPPORTER_AGENT), COMPANION_COMPID, cell_codec=cell_codec)
+        self.gate = BudgetGate(_NullBus(), budget_bits, cell_codec.b0, period_steps)
+        self._requests: dict[int, PathRequest] = {}
+        self._cells: dict[int, list[MapCells]] = {}
+        self._acks: list[CellsAck] = []
+
+    def send_request(self, req: PathRequest) -> None:
+        self._requests[req.seeker] = req
+
+    def collect_requests(self, step: int) -> dict[int, PathRequest]:
+        out, self._requests = self._requests, {}
+        return out
+
+    def send_cells(self, msg: MapCells) -> None:
+        self.gate.publish_many(keys.cells_key(self.run, msg.seeker), self.codec.encode(msg))
+        self._cells.setdefault(msg.seeker, []).append(msg)
+
+    def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
+        return self._cells.pop(seeker, [])
+
+    def send_ack(self, ack: CellsAck) -> None:
+        self._acks.append(ack)
+
+    def collect_acks(self, step: int) -> list[CellsAck]:
+        out, self._acks = self._acks, []
+        return out
+
+    def set_step(self, step: int) -> None:
+        pass
+
+    def recorded(self) -> list[tuple[str, bytes]]:
+        return []
+
+    def stats(self) -> dict:
+        st = self.gate.stats()
+        st["rejections"] = {}
+        return st
+
+    def link_stats(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        pass

@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "services.cmd_service",
     "services.cmd_sweep",
     "services.cmd_loss",
+    "services.bench",
     "sim_vehicles.sitl",
     "protocol.logcli",
 ]

@@ -101,15 +101,23 @@ def write_result(res: RunResult, out: Path) -> Path:
     return save_run(res, out)
 
 
-def make_transport(sc: Scenario, framework: str, budget: int | None, team, run_id: str = "run", *, on_reject=None):
-    """The in-process bus transport: real MAVLink 2 frames through a budget gate."""
+def make_transport(sc: Scenario, framework: str, budget: int | None, team, run_id: str = "run", *, on_reject=None,
+                   counting: bool = False):
+    """The in-process bus transport: real MAVLink 2 frames through a budget gate.
+
+    ``counting``: the sweep's fast path on perfect links — map cells encoded and
+    metered by the same codec and gate, values handed over without decoding.
+    """
     from protocol.cells import CellCodec, cell_bits
-    from protocol.transport import BusTransport
+    from protocol.transport import BusTransport, CountingTransport
 
     occ_bits, coord_bits, _ = cell_bits(sc.width, sc.height, sc.params.phi_max)
     codec = CellCodec(occ_bits, coord_bits, scenario_b0(sc))
     policy = FRAMEWORKS[framework][0]
     budget_bits = budget * codec.b0 if policy == "milp" else None
+    if counting and (sc.links is None or sc.links.perfect):
+        return CountingTransport(run_id, list(range(1, len(team.seekers) + 1)), codec, (sc.width, sc.height),
+                                 budget_bits=budget_bits, period_steps=sc.params.T)
     return BusTransport(run_id, list(range(1, len(team.seekers) + 1)), codec, (sc.width, sc.height),
                         budget_bits=budget_bits, period_steps=sc.params.T, on_reject=on_reject,
                         signing=signing_config(), links=sc.links)
@@ -152,7 +160,7 @@ def flysend_version() -> str:
 
 
 def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | None, *,
-            wire_log: bool = True) -> RunResult:
+            wire_log: bool = True, fast: bool = False) -> RunResult:
     """One in-process run through the real frames; writes result.json (and wire.mcap) to ``out``."""
     from services.recording import WireRecorder
 
@@ -167,7 +175,7 @@ def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | 
         recorder = WireRecorder(out / "wire.mcap", run_metadata(sc, framework, budget, trial, run_id), transport)
         holder.append(recorder)
     else:
-        transport = make_transport(sc, framework, budget, team, run_id)
+        transport = make_transport(sc, framework, budget, team, run_id, counting=fast)
     try:
         res = run_simulation(sc, framework, budget, team=team, trial=trial, transport=transport, recorder=recorder)
     finally:
@@ -175,8 +183,10 @@ def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | 
             recorder.close()
     st = transport.stats()
     res.wire_bytes = sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells"))
-    res.extra["wire_bytes_total"] = st["wire_bytes"]
-    res.extra["frames"] = st["frames"]
+    counted_only = type(transport).__name__ == "CountingTransport"
+    # The fast path meters only the map-cell frames: say so rather than under-count.
+    res.extra["wire_bytes_total"] = None if counted_only else st["wire_bytes"]
+    res.extra["frames"] = None if counted_only else st["frames"]
     res.extra["max_bits_per_period"] = st["max_bits_per_period"]
     res.extra["budget_refused"] = st["refused"]
     res.extra["rejections"] = st["rejections"]

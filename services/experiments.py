@@ -262,7 +262,8 @@ def simulate(sc, spec: RunSpec) -> dict:
 
     team = sc.team if spec.trial is None else trial_team(sc, spec.trial, spec.seed)
     budget = spec.budget if spec.budget is not None else sc.sim.budget_cells
-    res = run_one(sc, spec.framework, budget, team, spec.trial, None, wire_log=False)
+    # The fast path (no decoding) on perfect links; tests check it equals the full one.
+    res = run_one(sc, spec.framework, budget, team, spec.trial, None, wire_log=False, fast=True)
     return res.to_json()
 
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import Cell, CellsAck, CellValue, MapCells, PathRequest
+from protocol.messages import Cell, CellsAck, CellValue, MapCells, PathRequest, SensorPatch
 from services.params import Params
 from services.planning import plan_seeker, seeker_step_costs
 
@@ -102,23 +102,37 @@ class Seeker:
             self.failed = True
 
     def _merge(self, cells: Iterable[CellValue], mask: np.ndarray) -> int:
+        arr = np.asarray(cells if isinstance(cells, (list, tuple)) else list(cells), dtype=np.int64).reshape(-1, 3)
+        if not len(arr):
+            return 0
         h, w = self.shape
-        changed = 0
-        for o, x, y in cells:
-            if not (0 <= x < w and 0 <= y < h):
-                continue
-            mask[y, x] = True
-            if not self.known[y, x] or self.belief[y, x] != o:
-                self.known[y, x] = True
-                self.belief[y, x] = o
-                changed += 1
+        o, x, y = arr[:, 0], arr[:, 1], arr[:, 2]
+        inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+        o, x, y = o[inside], x[inside], y[inside]
+        mask[y, x] = True
+        changed = int(np.count_nonzero(~self.known[y, x] | (self.belief[y, x] != o)))
         if changed:
+            # Later duplicates of a cell win, as in a loop over the cells.
+            self.known[y, x] = True
+            self.belief[y, x] = o
             self._version += 1
         return changed
 
     def observe(self, cells: Iterable[CellValue]) -> None:
         """Merge the seeker's own n_s x n_s sensing."""
         self._merge(cells, self.sensed)
+
+    def observe_patch(self, patch: SensorPatch) -> None:
+        """Merge a sensor patch (the same as ``observe(patch.cells())``, as one block)."""
+        ys = slice(patch.y0, patch.y0 + patch.height)
+        xs = slice(patch.x0, patch.x0 + patch.width)
+        block = np.asarray(patch.values, dtype=self.belief.dtype).reshape(patch.height, patch.width)
+        known = self.known[ys, xs]
+        if not known.all() or (self.belief[ys, xs] != block).any():
+            self._version += 1
+        known[...] = True
+        self.belief[ys, xs] = block
+        self.sensed[ys, xs] = True
 
     def receive(self, cells: Iterable[CellValue]) -> None:
         """Merge cells sent by the supporter; they count as known (Section III-B)."""

@@ -177,12 +177,12 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
         transport.set_step(step)  # frames the links held back are due now
         # 1. sense
         if supporter is not None:
-            supporter.observe(world.sense(SUPPORTER_ID, step, supporter.pos, p.n_h).cells())
+            supporter.observe_patch(world.sense(SUPPORTER_ID, step, supporter.pos, p.n_h))
         for s in seekers:
             # Arrived seekers sense too: with n_s = 1 the goal cell (and its
             # cost, eq. 3) becomes known only once the seeker stands on it.
             if not s.failed:
-                s.observe(world.sense(s.sid, step, s.pos, p.n_s).cells())
+                s.observe_patch(world.sense(s.sid, step, s.pos, p.n_s))
         # 2. arrive (or give up)
         for s in seekers:
             s.check_status()

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import Cell, CellValue, MapCells, PathRequest
+from protocol.messages import Cell, CellValue, MapCells, PathRequest, SensorPatch
 from services.allocation import allocate_bandwidth
 from services.exploration import ExplorationState, select_waypoints
 from services.params import Params
@@ -87,6 +87,15 @@ class Supporter:
         self.nav = ExplorationState(w, h, self.params.n_h, self.params.lambda1)
 
     # -- sensing --------------------------------------------------------
+    def observe_patch(self, patch: SensorPatch) -> None:
+        """Merge an n_h x n_h sensor patch into M^h_e (the same as ``observe(patch.cells())``)."""
+        ys = slice(patch.y0, patch.y0 + patch.height)
+        xs = slice(patch.x0, patch.x0 + patch.width)
+        self.known[ys, xs] = True
+        self.occ[ys, xs] = np.asarray(patch.values, dtype=self.occ.dtype).reshape(patch.height, patch.width)
+        # Only FI sends the observation as cells; the others need no list of it.
+        self.last_observation = patch.cells() if self.policy == "fi" else []
+
     def observe(self, cells: Iterable[CellValue]) -> None:
         """Merge the supporter's n_h x n_h observation into M^h_e."""
         obs = []

@@ -40,8 +40,7 @@ class World:
         x0, y0 = max(pos[0] - half, 0), max(pos[1] - half, 0)
         x1, y1 = min(pos[0] + half, self.width - 1), min(pos[1] + half, self.height - 1)
         block = self.occ[y0:y1 + 1, x0:x1 + 1]
-        return SensorPatch(agent, step, x0, y0, x1 - x0 + 1, y1 - y0 + 1,
-                           tuple(int(v) for v in block.ravel()))
+        return SensorPatch(agent, step, x0, y0, x1 - x0 + 1, y1 - y0 + 1, tuple(block.ravel().tolist()))
 
     def ground_move(self, pos: Cell, target: Cell) -> tuple[Cell, bool]:
         """A UGV's one-cell 4-connected move; it refuses to enter an obstacle."""
