@@ -21,12 +21,19 @@ What goes on the wire (compid 191 -> the autopilot, compid 1):
   MAV_FRAME_GLOBAL_RELATIVE_ALT_INT waypoints at the cells' centres, then
   MAV_CMD_MISSION_START.
 
+With a signing key every frame sent is MAVLink 2 signed and every frame
+received must be signed with the same key: unsigned, wrongly signed and
+replayed frames are dropped by the link's :class:`protocol.codec.Decoder` and
+counted in :attr:`MavlinkCompanion.rejections`. Signing timestamps follow the
+link's ``clock`` plus ``signing_offset_s`` (see :func:`signing_offset`).
+
 Nothing here knows the services or the simulated vehicles: the cell geometry
 (:class:`protocol.geo.CellFrame`, which also gives the map size) is passed in.
 """
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Callable
 from types import ModuleType
 from typing import Any, Protocol
@@ -43,6 +50,7 @@ from protocol.mission import (
     MissionItem,
     TransferState,
 )
+from protocol.signing import SigningConfig, timestamp_from_seconds
 from protocol.udp import UdpEndpoint
 from protocol.vehicle_link import VehicleLink, VehicleLinkError, VehicleObservation
 
@@ -56,6 +64,26 @@ MAV_AUTOPILOT_INVALID = 8
 MISSION_STATE_ACTIVE = 3
 _POSITION_ONLY = 0b110111111000  # SET_POSITION_TARGET type_mask: use x, y, z only
 _NO_MISSION = 65535
+
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+"""2015-01-01 00:00:00 UTC, the origin of MAVLink 2 signing timestamps, in Unix seconds."""
+
+
+def signing_offset(wall_s: float, clock_s: float) -> float:
+    """Seconds to add to a clock reading ``clock_s`` to get seconds since the signing epoch.
+
+    ``wall_s`` is the Unix time read at the same instant (by the caller, once):
+    signing timestamps then follow the monotonic clock but sit where other
+    MAVLink peers (pymavlink, MAVProxy, autopilots) expect them, so their
+    "stale new stream" checks accept ours and ours accept theirs.
+    """
+    return wall_s - SIGNING_EPOCH_UNIX_S - clock_s
+
+
+def clock_signing(key: bytes, clock: Callable[[], float], offset_s: float = 0.0, link_id: int = 0) -> SigningConfig:
+    """A :class:`SigningConfig` whose timestamps are ``clock() + offset_s`` seconds (never negative)."""
+    return SigningConfig(bytes(key), link_id, lambda: timestamp_from_seconds(max(0.0, clock() + offset_s)))
+
 
 Tap = Callable[[str, bytes], None]
 """``tap(direction, frame)``: ``"out"`` for frames to the vehicle, ``"in"`` for frames from it."""
@@ -105,13 +133,15 @@ class MavlinkCompanion(VehicleLink):
     the same system, the vehicle's companion computer); ``agent`` the agent
     number its sensor patches carry (default: from the sysid). ``timeout_s``
     bounds every wait for the vehicle; requests are re-sent every ``retry_s``.
-    ``clock`` is only used to time those waits.
+    ``clock`` times those waits and, with ``signing_key``, the signing
+    timestamps (``clock() + signing_offset_s`` seconds since the signing epoch).
     """
 
     def __init__(self, transport: FrameTransport, *, sysid: int, cell_frame: CellFrame,
                  dialect: ModuleType = flysend, agent: int | None = None, tap: Tap | None = None,
                  timeout_s: float = 5.0, retry_s: float = 0.25, clock: Callable[[], float] = time.monotonic,
-                 phi_max: int = 100, compid: int = COMPANION_COMPID, altitude_m: float = 10.0) -> None:
+                 phi_max: int = 100, compid: int = COMPANION_COMPID, altitude_m: float = 10.0,
+                 signing_key: bytes | None = None, signing_offset_s: float = 0.0, signing_link_id: int = 0) -> None:
         self.transport = transport
         self.sysid = sysid
         self.compid = compid
@@ -124,9 +154,11 @@ class MavlinkCompanion(VehicleLink):
         self.clock = clock
         self.altitude_m = altitude_m
         cc = CellCodec.for_map(cell_frame.width, cell_frame.height, phi_max)
-        self._codec = Codec(dialect, sysid, compid, cell_codec=cc, phi_max=phi_max)
+        self.signing = None if signing_key is None else clock_signing(signing_key, clock, signing_offset_s,
+                                                                      signing_link_id)
+        self._codec = Codec(dialect, sysid, compid, cell_codec=cc, phi_max=phi_max, signing=self.signing)
         self._decoder = Decoder(dialect, cell_codec=cc, map_size=(cell_frame.width, cell_frame.height),
-                                phi_max=phi_max)
+                                phi_max=phi_max, signing=self.signing)
         self._mission = MissionClient(dialect, sysid, compid, sysid, AUTOPILOT_COMPID)
         self.connected = False
         self.uploads = 0
@@ -144,6 +176,16 @@ class MavlinkCompanion(VehicleLink):
         self._heard_heartbeat = False
         self._last_hb_sent = -1e9
         self._closed = False
+
+    @property
+    def rejections(self) -> Counter[str]:
+        """Frames from the vehicle dropped, per reason (``unsigned``, ``bad_signature``, ``replay``, ...)."""
+        return self._decoder.rejections
+
+    @property
+    def accepted(self) -> int:
+        """Frames from the vehicle accepted."""
+        return self._decoder.accepted
 
     # -- wire -----------------------------------------------------------------
 

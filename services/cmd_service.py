@@ -46,11 +46,18 @@ def _signing(args: argparse.Namespace):
 
 
 def _link(args: argparse.Namespace, spec, agent: int):
-    """The vehicle link of ``agent`` (0 = the UAV, k = UGV k)."""
+    """The vehicle link of ``agent`` (0 = the UAV, k = UGV k); MAVLink 2 signed when a key is configured."""
+    import os
+    import time
+
     from protocol.ids import agent_sysid
-    from protocol.mavlink_link import MavlinkVehicleLink
+    from protocol.mavlink_link import MavlinkVehicleLink, signing_offset
+    from protocol.signing import load_signing_key
     from sim_vehicles.sitl import DEFAULT_HOME, parse_home, scenario_cell_frame
 
+    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
+    signing = {} if key is None else {"signing_key": key,
+                                      "signing_offset_s": signing_offset(time.time(), time.monotonic())}
     home = DEFAULT_HOME if args.home is None else parse_home(args.home)
     frame = scenario_cell_frame(spec.sc, home)
     if args.vehicle == "inprocess":
@@ -63,10 +70,10 @@ def _link(args: argparse.Namespace, spec, agent: int):
         start = spec.team.supporter if agent == 0 else spec.team.seekers[agent - 1][0]
         vehicle = SimVehicle("uav" if agent == 0 else "ugv", agent_sysid(agent), world, start,
                              p.n_h if agent == 0 else p.n_s, frame, phi_max=p.phi_max)
-        return InProcessVehicleLink(vehicle, timeout_s=args.timeout_s)
+        return InProcessVehicleLink(vehicle, timeout_s=args.timeout_s, **signing)
     try:
         return MavlinkVehicleLink(args.vehicle, sysid=agent_sysid(agent), cell_frame=frame,
-                                  timeout_s=args.timeout_s)
+                                  timeout_s=args.timeout_s, **signing)
     except ValueError as exc:
         raise UserError(f"--vehicle: {exc}") from None
 

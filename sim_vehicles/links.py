@@ -21,8 +21,9 @@ class LoopbackTransport:
 
     synchronous = True
 
-    def __init__(self, vehicle: SimVehicle, clock: Callable[[], float]) -> None:
-        self.framer = VehicleFramer(vehicle)
+    def __init__(self, vehicle: SimVehicle, clock: Callable[[], float], *, signing_key: bytes | None = None,
+                 signing_offset_s: float = 0.0) -> None:
+        self.framer = VehicleFramer(vehicle, signing_key=signing_key, signing_offset_s=signing_offset_s)
         self.clock = clock
         self._queue: deque[bytes] = deque()
 
@@ -39,11 +40,18 @@ class LoopbackTransport:
 
 
 class InProcessVehicleLink(MavlinkCompanion):
-    """The :class:`protocol.vehicle_link.VehicleLink` of an in-process simulated vehicle."""
+    """The :class:`protocol.vehicle_link.VehicleLink` of an in-process simulated vehicle.
+
+    With ``signing_key`` both ends sign and verify, with timestamps from
+    ``clock`` (shared by the link and the vehicle) plus ``signing_offset_s``.
+    """
 
     def __init__(self, vehicle: SimVehicle, *, tap: Tap | None = None,
-                 clock: Callable[[], float] = time.monotonic, timeout_s: float = 5.0) -> None:
-        super().__init__(LoopbackTransport(vehicle, clock), sysid=vehicle.sysid, cell_frame=vehicle.frame,
+                 clock: Callable[[], float] = time.monotonic, timeout_s: float = 5.0,
+                 signing_key: bytes | None = None, signing_offset_s: float = 0.0) -> None:
+        transport = LoopbackTransport(vehicle, clock, signing_key=signing_key, signing_offset_s=signing_offset_s)
+        super().__init__(transport, sysid=vehicle.sysid, cell_frame=vehicle.frame,
                          dialect=vehicle.d, agent=vehicle.agent, tap=tap, timeout_s=timeout_s, clock=clock,
-                         phi_max=vehicle.phi_max, altitude_m=vehicle.altitude_m)
+                         phi_max=vehicle.phi_max, altitude_m=vehicle.altitude_m,
+                         signing_key=signing_key, signing_offset_s=signing_offset_s)
         self.vehicle = vehicle

@@ -10,6 +10,7 @@ and stops cleanly on SIGINT / SIGTERM.
 from __future__ import annotations
 
 import argparse
+import json
 import select
 import signal
 import sys
@@ -74,6 +75,9 @@ def register(sub) -> None:
                    help=f"position of the local origin (default {DEFAULT_HOME[0]},{DEFAULT_HOME[1]},{DEFAULT_HOME[2]:g})")
     p.add_argument("--altitude", type=_positive, default=10.0, help="UAV flight altitude above home, m")
     p.add_argument("--allow-any-interface", action="store_true", help="allow non-loopback link addresses")
+    p.add_argument("--signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex digits; or set FLYSEND_SIGNING_KEY): sign every frame, "
+                        "drop unsigned, wrongly signed and replayed ones")
     p.set_defaults(func=cmd_sitl)
 
 
@@ -107,8 +111,6 @@ def build_vehicle(args: argparse.Namespace):
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from sim_vehicles.vehicle import VehicleFramer
-
     urls = list(args.link) + list(args.gcs)
     specs = [parse_udp_url(u, allow_any_interface=args.allow_any_interface) for u in urls]
     vehicle = build_vehicle(args)
@@ -116,10 +118,24 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     try:
         for s in specs:
             endpoints.append(UdpEndpoint(s, allow_any_interface=args.allow_any_interface))
-        return _serve(vehicle, VehicleFramer(vehicle), endpoints, args.kind)
+        return _serve(vehicle, _framer(vehicle, args), endpoints, args.kind)
     finally:
         for e in endpoints:
             e.close()
+
+
+def _framer(vehicle, args: argparse.Namespace):
+    """The vehicle's framer, signing with the configured key (timestamps from the monotonic ``now``)."""
+    import os
+
+    from protocol.mavlink_link import signing_offset
+    from protocol.signing import load_signing_key
+    from sim_vehicles.vehicle import VehicleFramer
+
+    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
+    if key is None:
+        return VehicleFramer(vehicle)
+    return VehicleFramer(vehicle, signing_key=key, signing_offset_s=signing_offset(time.time(), time.monotonic()))
 
 
 def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str) -> int:
@@ -155,6 +171,8 @@ def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+    # What a hostile or keyless peer tried: frames dropped per reason, commands refused.
+    print(f"{kind} sysid {vehicle.sysid} counters {json.dumps(framer.counters(), sort_keys=True)}", flush=True)
     print(f"{kind} sysid {vehicle.sysid} stopped", flush=True)
     return 0
 

@@ -17,17 +17,18 @@ times per second of passed-in time.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections import Counter
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
 from protocol.cells import CellCodec
-from protocol.codec import Codec
+from protocol.codec import Codec, Decoder
 from protocol.dialect import flysend
 from protocol.geo import CellFrame
 from protocol.ids import AUTOPILOT_COMPID, sysid_agent
-from protocol.messages import Cell, SensorPatch
+from protocol.messages import Cell, SensorPatch, StepTick
 from protocol.mission import (
     FRAME_GLOBAL,
     FRAME_GLOBAL_INT,
@@ -38,6 +39,7 @@ from protocol.mission import (
     MissionItem,
     MissionServer,
 )
+from protocol.signing import SigningConfig, timestamp_from_seconds
 from sim_vehicles.world import World
 
 # common.xml constants used below (the dialect module holds them too; named
@@ -131,6 +133,9 @@ BROADCAST_TYPES = frozenset({
     "MISSION_ITEM_REACHED", "FLYSEND_SENSOR_PATCH", "STATUSTEXT", "EXTENDED_SYS_STATE",
 })
 
+_RESULT_NAMES = {MAV_RESULT_TEMPORARILY_REJECTED: "command_temporarily_rejected", MAV_RESULT_DENIED: "command_denied",
+                 MAV_RESULT_UNSUPPORTED: "command_unsupported", MAV_RESULT_FAILED: "command_failed"}
+
 FIRMWARE_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # 0.1.0 release
 
 
@@ -190,6 +195,8 @@ class SimVehicle:
         self.altitude_m = altitude_m
         self.phi_max = phi_max
         # Read-only parameters: enough for a GCS's parameter download to finish.
+        self.refusals: Counter[str] = Counter()
+        """Well-formed messages the vehicle refused, per reason (kept across a reboot)."""
         self._params = [
             _Param("SYSID_THISMAV", float(sysid), 6),      # MAV_PARAM_TYPE_INT32
             _Param("FLYSEND_N_SENSE", float(n_sense), 6),
@@ -362,7 +369,10 @@ class SimVehicle:
         moving; an older ``k`` is ignored.
         """
         if self.last_step is not None and k <= self.last_step:
-            return list(self._last_obs) if k == self.last_step else []
+            if k < self.last_step:
+                self.refusals["old_step"] += 1
+                return []
+            return list(self._last_obs)
         return self._tick(k, now)
 
     def _tick(self, k: int, now: float) -> list[Any]:
@@ -458,6 +468,7 @@ class SimVehicle:
         if kind == "FLYSEND_STEP":
             return out + self.step(msg.step, now)
         if not self._for_me(msg):
+            self.refusals["other_target"] += 1
             return out
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             return out + self._command(msg, now)
@@ -476,6 +487,8 @@ class SimVehicle:
         return out
 
     def _ack(self, msg: Any, command: int, result: int) -> Any:
+        if result != MAV_RESULT_ACCEPTED:
+            self.refusals[_RESULT_NAMES.get(result, "command_refused")] += 1
         return self.d.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
     def _command(self, msg: Any, now: float) -> list[Any]:
@@ -483,7 +496,9 @@ class SimVehicle:
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
         ack = lambda r: [self._ack(msg, cmd, r)]  # noqa: E731
         if cmd == MAV_CMD_COMPONENT_ARM_DISARM:
-            arm = p[0] >= 0.5
+            if p[0] not in (0.0, 1.0):  # NaN or junk must not disarm a flying vehicle
+                return ack(MAV_RESULT_DENIED)
+            arm = p[0] == 1.0
             if not arm:
                 self.mission_running = False
                 self.guided_target = None
@@ -517,6 +532,9 @@ class SimVehicle:
             return ack(MAV_RESULT_DENIED) if m is None else ack(MAV_RESULT_ACCEPTED) + [m]
         if cmd == MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return ack(MAV_RESULT_ACCEPTED) + [self.autopilot_version()]
+        if cmd in (MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_GET_MESSAGE_INTERVAL) and not (
+                math.isfinite(p[0]) and math.isfinite(p[1])):
+            return ack(MAV_RESULT_DENIED)
         if cmd == MAV_CMD_SET_MESSAGE_INTERVAL:
             msgid, interval_us = int(p[0]), p[1]
             if self._message(msgid, now) is None or msgid in (MSG_HOME_POSITION, MSG_AUTOPILOT_VERSION):
@@ -550,6 +568,12 @@ class SimVehicle:
         return ack(MAV_RESULT_ACCEPTED) + [self.mission_current()]
 
     def _position_target(self, msg: Any, now: float) -> list[Any]:
+        out = self._position_target_answer(msg, now)
+        if out[0].get_type() == "STATUSTEXT":
+            self.refusals["position_target"] += 1
+        return out
+
+    def _position_target_answer(self, msg: Any, now: float) -> list[Any]:
         if msg.type_mask & _IGNORE_POSITION or msg.coordinate_frame not in (FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED):
             return [self._text(MAV_SEVERITY_WARNING, "position target: need a LOCAL_NED position")]
         north, east = float(msg.x), float(msg.y)
@@ -630,35 +654,73 @@ class VehicleFramer:
 
     ``feed(data, now)`` parses one datagram and returns ``(frame, broadcast)``
     pairs; ``poll(now)`` the frames of the telemetry due (all broadcast).
+
+    Every received byte goes through a :class:`protocol.codec.Decoder` first:
+    malformed frames, MAVLink 1, unknown ids, hostile field values of the
+    flysend messages and (with ``signing_key``) unsigned, wrongly signed and
+    replayed frames are dropped before the vehicle sees them, counted in
+    :attr:`rejections`. With a key everything sent is signed too. Signing
+    timestamps follow the passed-in ``now``: ``now + signing_offset_s``
+    seconds since the MAVLink signing epoch (2015-01-01 UTC), so a process
+    whose ``now`` is ``time.monotonic()`` passes
+    ``protocol.mavlink_link.signing_offset(time.time(), time.monotonic())``.
     """
 
-    def __init__(self, vehicle: SimVehicle) -> None:
+    def __init__(self, vehicle: SimVehicle, *, signing_key: bytes | None = None, signing_link_id: int = 0,
+                 signing_offset_s: float = 0.0,
+                 on_reject: Callable[[str, bytes], None] | None = None) -> None:
         self.vehicle = vehicle
         d = vehicle.d
-        self._out = d.MAVLink(None, srcSystem=vehicle.sysid, srcComponent=AUTOPILOT_COMPID)
-        self._in = d.MAVLink(None)
-        self._in.robust_parsing = True
+        self._now = 0.0
+        self.signing = None if signing_key is None else SigningConfig(
+            bytes(signing_key), signing_link_id,
+            lambda: timestamp_from_seconds(max(0.0, self._now + signing_offset_s)))
+        cc = CellCodec.for_map(vehicle.world.width, vehicle.world.height, vehicle.phi_max)
+        self._out = Codec(d, vehicle.sysid, AUTOPILOT_COMPID, cell_codec=cc, signing=self.signing,
+                          phi_max=vehicle.phi_max)
+        self.decoder = Decoder(d, cell_codec=cc, map_size=(vehicle.world.width, vehicle.world.height),
+                               signing=self.signing, phi_max=vehicle.phi_max, on_reject=on_reject)
+        self.ignored = 0
+        """Accepted flysend values the vehicle has no use for (path requests, map cells, ...)."""
+
+    @property
+    def rejections(self) -> Counter[str]:
+        """Frames dropped before the vehicle, per reason (``protocol.codec.REJECTION_REASONS``)."""
+        return self.decoder.rejections
+
+    def counters(self) -> dict[str, Any]:
+        """What the link did: frames accepted, rejected per reason, refused by the vehicle per reason."""
+        return {"accepted": self.decoder.accepted, "rejected": dict(sorted(self.rejections.items())),
+                "refused": dict(sorted(self.vehicle.refusals.items())), "ignored": self.ignored}
 
     def pack(self, msg: Any) -> bytes:
-        frame = msg.pack(self._out)
-        self._out.seq = (self._out.seq + 1) % 256
-        return bytes(frame)
+        return self._out.encode_mavlink(msg)
 
     def _frames(self, msgs: Iterable[Any]) -> list[tuple[bytes, bool]]:
         return [(self.pack(m), m.get_type() in BROADCAST_TYPES) for m in msgs]
 
-    def parse(self, data: bytes) -> list[Any]:
-        try:
-            msgs = self._in.parse_buffer(bytes(data)) or []
-        except Exception:  # pymavlink raises on some malformed input even when robust
-            return []
-        return [m for m in msgs if m.get_type() != "BAD_DATA"]
+    def parse(self, data: bytes, now: float | None = None) -> list[Any]:
+        """The messages for the vehicle in one datagram (FLYSEND_STEP as :class:`StepTick`)."""
+        if now is not None:
+            self._now = now
+        d = self.vehicle.d
+        out = []
+        for v in self.decoder.feed(data):
+            if isinstance(v, StepTick):
+                # The decoder hands the tick over as a value; the vehicle takes the message.
+                out.append(d.MAVLink_flysend_step_message(v.step, int(v.state)))
+            elif isinstance(v, d.MAVLink_message):
+                out.append(v)
+            else:
+                self.ignored += 1
+        return out
 
     def feed(self, data: bytes, now: float) -> list[tuple[bytes, bool]]:
         out: list[tuple[bytes, bool]] = []
-        for m in self.parse(data):
+        for m in self.parse(data, now):
             out += self._frames(self.vehicle.handle(m, now))
         return out
 
     def poll(self, now: float) -> list[bytes]:
+        self._now = now
         return [f for f, _ in self._frames(self.vehicle.poll(now))]
