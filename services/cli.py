@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "services.cmd_sweep",
     "services.cmd_loss",
     "services.bench",
+    "services.loadtest",
     "sim_vehicles.sitl",
     "protocol.logcli",
 ]
