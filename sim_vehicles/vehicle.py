@@ -532,8 +532,10 @@ class SimVehicle:
             return ack(MAV_RESULT_DENIED) if m is None else ack(MAV_RESULT_ACCEPTED) + [m]
         if cmd == MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return ack(MAV_RESULT_ACCEPTED) + [self.autopilot_version()]
-        if cmd in (MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_GET_MESSAGE_INTERVAL) and not (
-                math.isfinite(p[0]) and math.isfinite(p[1])):
+        # MESSAGE_INTERVAL's field ranges (the comparisons are also False for NaN).
+        if cmd in (MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_GET_MESSAGE_INTERVAL) and not 0 <= p[0] <= 0xFFFF:
+            return ack(MAV_RESULT_DENIED)
+        if cmd == MAV_CMD_SET_MESSAGE_INTERVAL and not -1 <= p[1] <= 0x7FFFFFFF:
             return ack(MAV_RESULT_DENIED)
         if cmd == MAV_CMD_SET_MESSAGE_INTERVAL:
             msgid, interval_us = int(p[0]), p[1]
