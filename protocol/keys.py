@@ -2,7 +2,7 @@
 
 Every key lives under a run prefix ``flysend/<run_id>/`` so that several runs
 can share one Zenoh network without hearing each other. ``run_id`` matches
-``[A-Za-z0-9_-]+``; agent, seeker and vehicle ids are non-negative integers.
+``[A-Za-z0-9][A-Za-z0-9_-]*``; agent, seeker and vehicle ids are non-negative integers.
 
 =====================================  =======  =====================================
 key                                    kind     carries
@@ -41,7 +41,8 @@ from functools import lru_cache
 PREFIX = "flysend"
 TOKEN_PREFIX = "flysend_bus/sub"
 
-_RUN_RE = re.compile(r"[A-Za-z0-9_-]+\Z")
+# A leading letter or digit: a run id travels as a command-line value, and "-x" would read as a flag.
+_RUN_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\Z")
 _TOKEN_RE = re.compile(r"[A-Za-z0-9_-]+\Z")
 _FORBIDDEN = set("#?$")
 
@@ -52,7 +53,7 @@ KINDS = ("request", "cells", "ack", "tick", "done", "tx", "rx", "sensor", "repor
 def check_run_id(run: str) -> str:
     """Return ``run`` if it is a valid run id, else raise ``ValueError``."""
     if not isinstance(run, str) or not _RUN_RE.match(run):
-        raise ValueError(f"run id {run!r} must match [A-Za-z0-9_-]+")
+        raise ValueError(f"run id {run!r} must match [A-Za-z0-9][A-Za-z0-9_-]*")
     return run
 
 

@@ -96,7 +96,39 @@ class _NullBus:
         pass
 
 
-class CountingTransport:
+class DirectTransport:
+    """Hands the value objects over unchanged (no bytes)."""
+
+    def __init__(self) -> None:
+        self._requests: dict[int, PathRequest] = {}
+        self._cells: dict[int, list[MapCells]] = {}
+        self._acks: list[CellsAck] = []
+
+    def send_request(self, req: PathRequest) -> None:
+        self._requests[req.seeker] = req
+
+    def collect_requests(self, step: int) -> dict[int, PathRequest]:
+        out, self._requests = self._requests, {}
+        return out
+
+    def send_cells(self, msg: MapCells) -> None:
+        self._cells.setdefault(msg.seeker, []).append(msg)
+
+    def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
+        return self._cells.pop(seeker, [])
+
+    def send_ack(self, ack: CellsAck) -> None:
+        self._acks.append(ack)
+
+    def collect_acks(self, step: int) -> list[CellsAck]:
+        out, self._acks = self._acks, []
+        return out
+
+    def set_step(self, step: int) -> None:
+        pass
+
+
+class CountingTransport(DirectTransport):
     """For sweeps on perfect links: values handed over directly, map cells still metered as frames.
 
     Every map-cell message is encoded by the supporter's real codec and goes
@@ -113,36 +145,14 @@ class CountingTransport:
         from protocol.dialect import flysend
         from protocol.ids import COMPANION_COMPID, SUPPORTER_AGENT, agent_sysid
 
+        super().__init__()
         self.run = run
         self.codec = Codec(flysend, agent_sysid(SUPPORTER_AGENT), COMPANION_COMPID, cell_codec=cell_codec)
         self.gate = BudgetGate(_NullBus(), budget_bits, cell_codec.b0, period_steps)
-        self._requests: dict[int, PathRequest] = {}
-        self._cells: dict[int, list[MapCells]] = {}
-        self._acks: list[CellsAck] = []
-
-    def send_request(self, req: PathRequest) -> None:
-        self._requests[req.seeker] = req
-
-    def collect_requests(self, step: int) -> dict[int, PathRequest]:
-        out, self._requests = self._requests, {}
-        return out
 
     def send_cells(self, msg: MapCells) -> None:
         self.gate.publish_many(keys.cells_key(self.run, msg.seeker), self.codec.encode(msg))
-        self._cells.setdefault(msg.seeker, []).append(msg)
-
-    def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
-        return self._cells.pop(seeker, [])
-
-    def send_ack(self, ack: CellsAck) -> None:
-        self._acks.append(ack)
-
-    def collect_acks(self, step: int) -> list[CellsAck]:
-        out, self._acks = self._acks, []
-        return out
-
-    def set_step(self, step: int) -> None:
-        pass
+        super().send_cells(msg)
 
     def recorded(self) -> list[tuple[str, bytes]]:
         return []

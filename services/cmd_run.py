@@ -7,30 +7,11 @@ import time
 from pathlib import Path
 
 from protocol.errors import UserError
+from services.argtypes import nonneg_int, probability
 from services.config import FRAMEWORK_LABELS, FRAMEWORKS, Scenario, load_config, scenario_b0, trial_team
 from services.simulator import RunResult, run_simulation
 
 DEFAULT_CONFIG = "configs/terrain32.yaml"
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
-def _probability(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a probability, got {text!r}") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
-    return v
 
 
 LINK_FLAGS = ("link_loss", "link_delay", "link_dup", "link_reorder", "outage", "link_seed")
@@ -65,19 +46,19 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
         p.add_argument("--framework", required=True, choices=sorted(FRAMEWORKS),
                        help="ui, fi0, fi1, milp0 or milp1 (Section IV)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--budget-cells", type=_nonneg_int, help="budget B in cells per period (default: the config's)")
-    g.add_argument("--budget-bits", type=_nonneg_int, help="budget B in bits per period; cells = floor(B / b0)")
-    p.add_argument("--trial", type=_nonneg_int, help="the K-th seeded random team instead of the config's team")
-    p.add_argument("--seed", type=_nonneg_int, help="base seed of the random teams (default: the config's)")
+    g.add_argument("--budget-cells", type=nonneg_int, help="budget B in cells per period (default: the config's)")
+    g.add_argument("--budget-bits", type=nonneg_int, help="budget B in bits per period; cells = floor(B / b0)")
+    p.add_argument("--trial", type=nonneg_int, help="the K-th seeded random team instead of the config's team")
+    p.add_argument("--seed", type=nonneg_int, help="base seed of the random teams (default: the config's)")
     p.add_argument("--map", help="a ROS map_server YAML to use instead of the config's map")
     f = p.add_argument_group("faulty links", "seeded radio faults on every link (default: the config's links:, "
                              "else perfect links as the paper assumes)")
-    f.add_argument("--link-loss", type=_probability, metavar="P", help="probability a frame is lost")
-    f.add_argument("--link-delay", type=_nonneg_int, metavar="N", help="steps a frame is delayed")
-    f.add_argument("--link-dup", type=_probability, metavar="P", help="probability a frame arrives twice")
-    f.add_argument("--link-reorder", type=_probability, metavar="P", help="probability a frame is held back a step")
+    f.add_argument("--link-loss", type=probability, metavar="P", help="probability a frame is lost")
+    f.add_argument("--link-delay", type=nonneg_int, metavar="N", help="steps a frame is delayed")
+    f.add_argument("--link-dup", type=probability, metavar="P", help="probability a frame arrives twice")
+    f.add_argument("--link-reorder", type=probability, metavar="P", help="probability a frame is held back a step")
     f.add_argument("--outage", action="append", metavar="FROM:TO", help="steps FROM..TO lose every frame (repeatable)")
-    f.add_argument("--link-seed", type=_nonneg_int, metavar="S", help="seed of the link faults")
+    f.add_argument("--link-seed", type=nonneg_int, metavar="S", help="seed of the link faults")
 
 
 def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from protocol.errors import UserError
+from services.argtypes import positive_float, positive_int
 
 
 def _spec(args: argparse.Namespace):
@@ -141,33 +142,13 @@ def _run_agent(args: argparse.Namespace, agent: int) -> int:
     return 0
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
 def add_common(p: argparse.ArgumentParser) -> None:
     from protocol.zenoh_config import add_zenoh_args
     from services.cmd_run import add_scenario_args
 
     add_scenario_args(p)
     p.add_argument("--run-id", default="run", help="the run's key prefix on the bus (default: %(default)s)")
-    p.add_argument("--timeout-s", type=_positive_float, default=60.0,
+    p.add_argument("--timeout-s", type=positive_float, default=60.0,
                    help="watchdog: give up when a peer is silent this long (wall time; default %(default)s)")
     p.add_argument("--signing-key-file", help="MAVLink 2 signing key file (64 hex digits); "
                    "or set FLYSEND_SIGNING_KEY")
@@ -183,7 +164,7 @@ def register(sub) -> None:
     add_common(c)
     c.add_argument("--out", required=True, help="output directory")
     c.add_argument("--no-wire-log", action="store_true", help="do not write wire.mcap")
-    c.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
+    c.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                    help="free-running: tick at HZ on the wall clock (hardware in the loop) and report step "
                         "jitter; default: lockstep")
     c.set_defaults(func=cmd_clock)
@@ -192,7 +173,7 @@ def register(sub) -> None:
         p = kinds.add_parser(name, help=f"the {name} service")
         add_common(p)
         if name == "seeker":
-            p.add_argument("--seeker", type=_positive_int, required=True, help="which seeker (1-indexed)")
+            p.add_argument("--seeker", type=positive_int, required=True, help="which seeker (1-indexed)")
         p.add_argument("--vehicle", required=True,
                        help="its vehicle: udpout:127.0.0.1:PORT / udpin:... (a flysend sitl or an autopilot), "
                        "or 'inprocess'")

@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from protocol.messages import Cell, CellsAck, MapCells, PathRequest
+from protocol.transport import DirectTransport
 from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
 from services.seeker import Seeker
 from services.supporter import Supporter
@@ -47,38 +48,6 @@ class Transport(Protocol):
     def send_ack(self, ack: CellsAck) -> None: ...
     def collect_acks(self, step: int) -> list[CellsAck]: ...
     def set_step(self, step: int) -> None: ...
-
-
-class DirectTransport:
-    """Hands the value objects over unchanged (no bytes)."""
-
-    def __init__(self) -> None:
-        self._requests: dict[int, PathRequest] = {}
-        self._cells: dict[int, list[MapCells]] = {}
-        self._acks: list[CellsAck] = []
-
-    def send_request(self, req: PathRequest) -> None:
-        self._requests[req.seeker] = req
-
-    def collect_requests(self, step: int) -> dict[int, PathRequest]:
-        out, self._requests = self._requests, {}
-        return out
-
-    def send_cells(self, msg: MapCells) -> None:
-        self._cells.setdefault(msg.seeker, []).append(msg)
-
-    def collect_cells(self, seeker: int, step: int) -> list[MapCells]:
-        return self._cells.pop(seeker, [])
-
-    def send_ack(self, ack: CellsAck) -> None:
-        self._acks.append(ack)
-
-    def collect_acks(self, step: int) -> list[CellsAck]:
-        out, self._acks = self._acks, []
-        return out
-
-    def set_step(self, step: int) -> None:
-        pass
 
 
 @dataclass

@@ -375,7 +375,7 @@ def test_keyexpr_validation_agrees_with_zenoh(pattern):
 
 @settings(max_examples=200, deadline=None)
 @given(
-    st.text("abcXYZ019_-", min_size=1, max_size=12),
+    st.from_regex(r"[abcXYZ019][abcXYZ019_-]{0,11}", fullmatch=True),
     st.integers(0, 2**16),
     st.sampled_from(["request", "cells", "ack", "done", "tx", "rx", "sensor", "tick"]),
 )

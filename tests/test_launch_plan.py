@@ -88,7 +88,7 @@ scenarios = st.fixed_dictionaries({
     "trial": st.one_of(st.none(), st.integers(0, 500)),
     "seed": st.one_of(st.none(), st.integers(0, 2**31)),
     "map": st.one_of(st.none(), st.sampled_from(["configs/maps/maze30.yaml", "/abs/dir with space/m.yaml"])),
-    "run_id": st.one_of(st.none(), st.from_regex(r"[A-Za-z0-9_-]{1,12}", fullmatch=True)),
+    "run_id": st.one_of(st.none(), st.from_regex(r"[A-Za-z0-9][A-Za-z0-9_-]{0,11}", fullmatch=True)),
     "out": st.sampled_from(["out/a", "/tmp/run dir/x"]),
     "r": st.integers(1, 6),
 })

@@ -126,7 +126,7 @@ def _expected_receive(name, key, run, seekers):
 
 
 @settings(max_examples=15, deadline=None)
-@given(seekers=st.integers(1, 4), run=st.from_regex(r"[A-Za-z0-9_-]{1,8}", fullmatch=True))
+@given(seekers=st.integers(1, 4), run=st.from_regex(r"[A-Za-z0-9][A-Za-z0-9_-]{0,7}", fullmatch=True))
 def test_rules_grant_exactly_the_services_pattern(seekers, run):
     acl = acl_rules(run, seekers)
     assert acl["enabled"] and acl["default_permission"] == "deny"
