@@ -250,17 +250,21 @@ class Targets:
         assert len(self.mission.items()) <= 64
 
 
-def run(seconds: float, seed: int, corpus: list[bytes], out=sys.stdout) -> int:
+def run(seconds: float, seed: int, corpus: list[bytes], out=None) -> int:
+    out = sys.stdout if out is None else out
     rng = random.Random(seed)
     deadline = time.monotonic() + seconds
     n = 0
     targets = Targets()
-    for data in corpus:  # the unmutated corpus first
-        targets.feed(data)
-    while time.monotonic() < deadline:
-        if n % RESET_EVERY == 0:
-            targets = Targets()
-        data = mutate(rng, corpus)
+    inputs = iter(corpus)  # the unmutated corpus first
+    while True:
+        data = next(inputs, None)
+        if data is None:
+            if time.monotonic() >= deadline:
+                break
+            if n % RESET_EVERY == 0:
+                targets = Targets()
+            data = mutate(rng, corpus)
         try:
             targets.feed(data)
         except Exception as exc:  # noqa: BLE001 - the point: report anything
