@@ -29,6 +29,7 @@ from protocol.faults import FaultyBus, LinkPlan
 from protocol.ids import SUPPORTER_AGENT
 from protocol.messages import CellsAck, MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
 from protocol.vehicle_link import VehicleLink, VehicleLinkError
+from services.checkpoint import VEHICLE_RESUMED_TEXT, Checkpoint
 from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
 from services.seeker import Seeker
 from services.simulator import RunResult, SeekerResult
@@ -95,16 +96,61 @@ def _unpack(s: str, dtype, shape) -> np.ndarray:
     return np.frombuffer(base64.b64decode(s), dtype=dtype).reshape(shape).copy()
 
 
+_FROM_ENV = object()
+
+
+def process_name(agent: int, *, vehicle: bool = False) -> str:
+    """The launch plan's name of an agent's service (``supporter``, ``seekerK``) or vehicle (``uav``, ``ugvK``)."""
+    if agent == SUPPORTER_AGENT:
+        return "uav" if vehicle else "supporter"
+    return f"ugv{agent}" if vehicle else f"seeker{agent}"
+
+
+_RADIO_COUNTERS = ("frames_sent", "frames_lost", "frames_duplicated", "frames_delayed", "frames_reordered")
+
+
+def _radio_state(radio: FaultyBus) -> dict:
+    with radio._lock:
+        return {"step": radio.step, "rngs": dict(radio._rngs), "held": list(radio._held), "order": radio._order,
+                "counters": {k: getattr(radio, k) for k in _RADIO_COUNTERS}}
+
+
+def _restore_radio(radio: FaultyBus, st: dict) -> None:
+    with radio._lock:
+        radio.step, radio._rngs, radio._held, radio._order = st["step"], dict(st["rngs"]), list(st["held"]), st["order"]
+        for k, v in st["counters"].items():
+            setattr(radio, k, v)
+
+
+
 class _Service:
+    """What the supporter and seeker services share: inbox, watchdog, vehicle calls, checkpoints.
+
+    Restarts (docs/hil.md, "Crashes"): at the end of every step, before
+    reporting it, a service saves its whole state (``checkpoint``; by default
+    the one ``flysend launch`` names in the environment). A restarted service
+    loads it, waits for its consumers again and reports StepDone(j, RESUMED);
+    the clock then re-publishes its current tick. A repeated tick of a step
+    already reported is answered by reporting it again.
+    """
+
     agent: int
 
     def __init__(self, spec: RunSpec, bus: Bus, link: VehicleLink, inputs: list[str], *, timeout_s: float = 60.0,
-                 signing=None) -> None:
+                 signing=None, checkpoint=_FROM_ENV) -> None:
         self.spec = spec
         self.bus = bus
         self.link = link
         self.timeout_s = timeout_s
         self.signing = signing
+        self.checkpoint = Checkpoint.from_env(process_name(self.agent)) if checkpoint is _FROM_ENV else checkpoint
+        self.last_done = -1
+        """The last step reported done (OK, ARRIVED or FAILED)."""
+        self.last_status: StepStatus | None = None
+        self.observed = -1
+        self.want: dict[str, int] = {}
+        self.checkpoint_s = 0.0
+        """Wall time spent writing checkpoints (the overhead they add to a run)."""
         # One queue for every input, the tick included: once the clock sees
         # every agent's inbox on the tick key, no agent can miss a frame.
         self.inbox = bus.subscribe(inputs + [keys.tick_key(spec.run_id)])
@@ -124,11 +170,82 @@ class _Service:
         except BusTimeout:
             raise ServiceError(f"agent {self.agent}: nothing heard on the bus for {self.timeout_s} s") from None
 
-    def _observe(self, step: int):
+    # -- the vehicle ---------------------------------------------------------------
+
+    def _vehicle(self, what: str, fn, *args):
+        """One vehicle call; if it fails (the vehicle was restarted mid-exchange, e.g. during a
+        mission upload it no longer knows) say hello again and repeat it once."""
         try:
-            return self.link.observe(step)
+            out = fn(*args)
         except VehicleLinkError as exc:
-            raise ServiceError(f"agent {self.agent}: vehicle: {exc}") from None
+            first = exc
+            try:
+                self.link.connect(self.timeout_s)
+                out = fn(*args)
+            except VehicleLinkError as exc:
+                raise ServiceError(f"agent {self.agent}: vehicle: {what}: {exc} (first: {first})") from None
+        self._vehicle_news()
+        return out
+
+    def _observe(self, step: int):
+        return self._vehicle("observe", self.link.observe, step)
+
+    def _vehicle_news(self) -> None:
+        """Tell the clock (for result.json) when our vehicle said it resumed from its checkpoint."""
+        texts = getattr(self.link, "statustext", None)
+        for t in [t for t in texts or () if t.startswith(VEHICLE_RESUMED_TEXT)]:
+            texts.remove(t)
+            self.clock.done(max(self.observed, self.last_done + 1, 0), StepStatus.VEHICLE_RESUMED)
+
+    # -- steps and checkpoints ----------------------------------------------------
+
+    def _end_step(self, k: int, status: StepStatus) -> None:
+        """Save the state of the end of step k, then report it (so no peer is ahead of the checkpoint)."""
+        self.last_done, self.last_status = k, status
+        if self.checkpoint is not None:
+            import time
+
+            t0 = time.perf_counter()
+            self.checkpoint.save(self._state())
+            self.checkpoint_s += time.perf_counter() - t0
+        self.clock.done(k, status)
+
+    def _repeated_tick(self, k: int) -> None:
+        """A tick of a step we already reported: a peer was restarted and may lack our report."""
+        if k == self.last_done and self.last_status is not None:
+            self._wait_consumers(self.want)
+            self.clock.done(k, self.last_status)
+
+    def _resume(self) -> bool:
+        """Load our checkpoint if we were restarted; whether we were."""
+        if self.checkpoint is None or not self.checkpoint.resume:
+            return False
+        state = self.checkpoint.load()
+        if state is not None:
+            self._restore(state)
+        return True
+
+    def _start(self) -> None:
+        resumed = self._resume()
+        self._wait_consumers(self.want)
+        if resumed:
+            print(f"{process_name(self.agent)}: resumed from {self.checkpoint.path} "
+                  f"(end of step {self.last_done})", flush=True)
+            self.clock.done(max(self.last_done, 0), StepStatus.RESUMED)
+
+    def _common_state(self) -> dict:
+        return {"last_done": self.last_done, "last_status": self.last_status, "observed": self.observed,
+                "radio": _radio_state(self.radio)}
+
+    def _restore_common(self, st: dict) -> None:
+        self.last_done, self.last_status, self.observed = st["last_done"], st["last_status"], st["observed"]
+        _restore_radio(self.radio, st["radio"])
+
+    def _state(self) -> dict:
+        raise NotImplementedError
+
+    def _restore(self, state: dict) -> None:
+        raise NotImplementedError
 
 
 class SeekerService(_Service):
@@ -149,13 +266,24 @@ class SeekerService(_Service):
         self.steps = 0
         self._pending: tuple[int, int] | None = None
         self._early: list[tuple[str, bytes]] = []
+        self._last_request: PathRequest | None = None
+        self._last_ack: CellsAck | None = None
+        talks = spec.policy != "none"
+        # Consumers: the supporter's inbox and the recorder; the clock, the
+        # recorder (and the supporter) for our step reports.
+        self.want = {self.clock.done_key: 3 if talks else 2}
+        if talks:
+            self.want[self.ep.request_key] = 2
+            self.want[self.ep.ack_key] = 2
 
     def _receive_until_supporter_done(self, step: int) -> None:
         """Merge every map-cell message that arrives until the supporter reports step ``step`` done.
 
         The supporter reports after its last send of the step, on the same
         session, so nothing it sent this step is still on the way — and a lost
-        or delayed message cannot hang the lockstep.
+        or delayed message cannot hang the lockstep. A repeated tick of this
+        step means a peer was restarted: send our request again (a restarted
+        supporter lost it).
         """
         s = self.seeker
         while True:
@@ -166,8 +294,31 @@ class SeekerService(_Service):
                     s.receive_message(m, step)
             elif kind == "done" and ident == SUPPORTER_AGENT:
                 for v in self.tick_decoder.feed(frame):
-                    if isinstance(v, StepDone) and v.agent == SUPPORTER_AGENT and v.step == step:
+                    if isinstance(v, StepDone) and v.agent == SUPPORTER_AGENT and v.step == step \
+                            and v.status == StepStatus.OK:
                         return
+            elif kind == "tick":
+                for v in self.tick_decoder.feed(frame):
+                    if isinstance(v, StepTick) and v.step == step and v.state == RunState.RUNNING:
+                        self._send_request(step, again=True)
+
+    def _send_request(self, k: int, *, again: bool = False) -> None:
+        if again:
+            self._wait_consumers(self.want)
+            if self._last_ack is not None:
+                self.ep.send_ack(self._last_ack)
+        else:
+            s = self.seeker
+            if self.spec.policy == "milp":
+                ack = s.make_ack()
+                if ack is not None:
+                    self._last_ack = ack
+                    self.ep.send_ack(ack)
+            self._last_request = s.request(k)
+        self.ep.send_request(self._last_request)
+        # Control traffic, after the request on the same session: the
+        # supporter decides once every seeker said this (requests may be lost).
+        self.clock.done(k, StepStatus.REQUESTED)
 
     def _wait_tick(self) -> StepTick:
         while True:
@@ -182,23 +333,19 @@ class SeekerService(_Service):
                     return v
 
     def run(self) -> dict:
+        self._start()
         s = self.seeker
         talks = self.spec.policy != "none"
-        # Consumers: the supporter's inbox and the recorder; the clock, the
-        # recorder (and the supporter) for our step reports.
-        want = {self.clock.done_key: 3 if talks else 2}
-        if talks:
-            want[self.ep.request_key] = 2
-            want[self.ep.ack_key] = 2
-        self._wait_consumers(want)
-        observed = -1
         while True:
             tick = self._wait_tick()
             k = tick.step
+            if tick.state == RunState.RUNNING and k <= self.last_done:
+                self._repeated_tick(k)
+                continue
             self.radio.set_step(k)  # frames the links held back are due now
-            if k != observed:
+            if k != self.observed:
                 obs = self._observe(k)
-                observed = k
+                self.observed = k
                 if self._pending is not None:
                     if obs.position != self._pending:
                         raise ServiceError(f"seeker {s.sid}: vehicle at {obs.position}, expected {self._pending}")
@@ -206,34 +353,37 @@ class SeekerService(_Service):
                     self.steps += 1
                     self._pending = None
                 if not s.failed:
-                    s.observe_patch(obs.patch)
+                    s.observe(obs.patch.cells())
                 s.check_status()
             if tick.state != RunState.RUNNING:
                 break
             if s.arrived or s.failed:
-                self.clock.done(k, StepStatus.ARRIVED if s.arrived else StepStatus.FAILED)
+                self._early.clear()  # an idle seeker receives nothing any more
+                self._end_step(k, StepStatus.ARRIVED if s.arrived else StepStatus.FAILED)
                 continue
             if talks:
-                if self.spec.policy == "milp":
-                    ack = s.make_ack()
-                    if ack is not None:
-                        self.ep.send_ack(ack)
-                self.ep.send_request(s.request(k))
-                # Control traffic, after the request on the same session: the
-                # supporter decides once every seeker said this (requests may be lost).
-                self.clock.done(k, StepStatus.REQUESTED)
+                self._send_request(k)
                 self._receive_until_supporter_done(k)
                 s.check_supporter(k)
             target = s.next_cell()
             if target is not None:
-                if self.link.move(target):
+                if self._vehicle("move", self.link.move, target):
                     self._pending = target
                 else:
                     s.blocked(target)
-            self.clock.done(k, StepStatus.OK)
+            self._end_step(k, StepStatus.OK)
         report = self.report()
         self.clock.report(json.dumps(report).encode())
         return report
+
+    def _state(self) -> dict:
+        return {**self._common_state(), "seeker": self.seeker, "steps": self.steps, "pending": self._pending,
+                "early": list(self._early), "last_request": self._last_request, "last_ack": self._last_ack}
+
+    def _restore(self, st: dict) -> None:
+        self._restore_common(st)
+        self.seeker, self.steps, self._pending = st["seeker"], st["steps"], st["pending"]
+        self._early, self._last_request, self._last_ack = list(st["early"]), st["last_request"], st["last_ack"]
 
     def report(self) -> dict:
         s = self.seeker
@@ -265,39 +415,46 @@ class SupporterService(_Service):
         self.clock = AgentClock(bus, spec.run_id, SUPPORTER_AGENT, self.ep.codec, self.ep.decoder)
         self._pending: tuple[int, int] | None = None
         self._buffer: list[tuple[str, bytes]] = []
+        self._resync = False
+        self.want = {keys.cells_key(spec.run_id, sid): 2 for sid in spec.seeker_ids}
+        # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
+        self.want[self.clock.done_key] = 3 + len(spec.seeker_ids)
 
     def run(self) -> dict:
+        self._start()
         sup = self.supporter
-        want = {keys.cells_key(self.spec.run_id, sid): 2 for sid in self.spec.seeker_ids}
-        # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
-        want[self.clock.done_key] = 3 + len(self.spec.seeker_ids)
-        self._wait_consumers(want)
-        observed = -1
         while True:
             tick = self._gather()
             k = tick.step
+            if tick.state == RunState.RUNNING and k <= self.last_done:
+                self._repeated_tick(k)
+                continue
             self.radio.set_step(k)
-            if k != observed:
+            if k != self.observed:
                 obs = self._observe(k)
-                observed = k
+                self.observed = k
                 if self._pending is not None:
                     if obs.position != self._pending:
                         raise ServiceError(f"supporter: vehicle at {obs.position}, expected {self._pending}")
                     sup.moved(obs.position)
                     self._pending = None
-                sup.observe_patch(obs.patch)
+                sup.observe(obs.patch.cells())
             if tick.state != RunState.RUNNING:
                 break
             requests, active = self._wait_seekers(k)
+            if self._resync:
+                # A seeker was restarted: its new inbox must hear this step's cells and report.
+                self._wait_consumers(self.want)
+                self._resync = False
             if active:
                 msgs, _ = sup.step(k, requests, active)
                 for m in msgs:
                     self.ep.send_cells(m)
                 nxt = sup.next_cell()
                 path = [nxt] + sup.nav.upcoming(nxt, UAV_LOOKAHEAD - 1)
-                self.link.set_path(path)
+                self._vehicle("set_path", self.link.set_path, path)
                 self._pending = nxt
-            self.clock.done(k, StepStatus.OK)
+            self._end_step(k, StepStatus.OK)
         report = self.report()
         self.clock.report(json.dumps(report).encode())
         return report
@@ -325,6 +482,7 @@ class SupporterService(_Service):
         pending = list(self._buffer)
         self._buffer.clear()
         want = set(self.spec.seeker_ids)
+        said = (StepStatus.REQUESTED, StepStatus.ARRIVED, StepStatus.FAILED)
         while True:
             for key, frame in pending:
                 kind, ident = keys.parse_key(key)
@@ -336,7 +494,11 @@ class SupporterService(_Service):
                     acks.extend(self.ep.decode_acks(key, frame))
                 elif kind == "done" and ident != SUPPORTER_AGENT:
                     for v in self.ep.decoder.feed(frame):
-                        if isinstance(v, StepDone) and v.agent == ident and v.step == k and v.status != StepStatus.OK:
+                        if not isinstance(v, StepDone) or v.agent != ident:
+                            continue
+                        if v.status == StepStatus.RESUMED:
+                            self._resync = True
+                        elif v.step == k and v.status in said:
                             status[v.agent] = v.status
             pending = []
             if want <= set(status):
@@ -349,6 +511,28 @@ class SupporterService(_Service):
             if keys.parse_key(key)[0] in ("request", "ack", "done"):
                 pending.append((key, frame))
 
+    def _state(self) -> dict:
+        g = self.ep.gate
+        with g._lock:
+            gate = {"refused": g.refused, "wire": dict(g._wire_by_key), "frames": g._frames,
+                    "map_frames": g._map_frames, "cells": g._cells,
+                    "per_period": {p: dict(v) for p, v in g._per_period.items()}}
+        return {**self._common_state(), "supporter": self.supporter, "pending": self._pending,
+                "buffer": list(self._buffer), "gate": gate}
+
+    def _restore(self, st: dict) -> None:
+        from collections import defaultdict
+
+        self._restore_common(st)
+        self.supporter, self._pending, self._buffer = st["supporter"], st["pending"], list(st["buffer"])
+        g, gs = self.ep.gate, st["gate"]
+        with g._lock:
+            g.refused, g._frames, g._map_frames, g._cells = gs["refused"], gs["frames"], gs["map_frames"], gs["cells"]
+            g._wire_by_key = defaultdict(int, gs["wire"])
+            g._per_period = defaultdict(lambda: defaultdict(int))
+            for p, v in gs["per_period"].items():
+                g._per_period[p].update(v)
+
     def report(self) -> dict:
         sup = self.supporter
         st = self.ep.gate.stats()
@@ -360,14 +544,25 @@ class SupporterService(_Service):
         }
 
 
+_STEP_END = (StepStatus.OK, StepStatus.ARRIVED, StepStatus.FAILED)
+
+
 class ClockService:
     """The lockstep clock and recorder: ticks, wire log, and result.json from the agents' reports."""
 
     def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
-                 wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None) -> None:
+                 wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None,
+                 log=None, progress_every: int = 10) -> None:
         """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
         free-running for hardware in the loop — tick k is due at t0 + k / rate on the
-        wall clock ``now`` (passed in), and the step jitter is reported."""
+        wall clock ``now`` (passed in), and the step jitter is reported.
+
+        ``log(line)`` gets one line per restart learnt of and ``step K recorded``
+        every ``progress_every`` steps (0: never); default: print to stdout."""
+        self._log = log if log is not None else (lambda line: print(line, flush=True))
+        self.progress_every = progress_every
+        self.restarts: list[dict] = []
+        """``{"process", "step"}`` per restarted process, in the order learnt of (result.json ``restarts``)."""
         self.rate_hz = rate_hz
         self._now = now
         self._sleep = sleep
@@ -428,10 +623,12 @@ class ClockService:
                 self.ep.tick(step)
                 out = self._wait_done(step, agents)
                 self._record(step)
+                if self.progress_every and step % self.progress_every == 0:
+                    self._log(f"clock: step {step} recorded")
                 if seekers <= out:
                     break
             self.ep.tick(step, RunState.FINISHED)
-            reports = self._wait_reports(agents)
+            reports = self._wait_reports(agents, step)
             self._record(step)
         finally:
             if self.writer is not None:
@@ -453,19 +650,51 @@ class ClockService:
                 missing = sorted(set(agents) - set(seen))
                 raise ServiceError(f"clock: no step {step} report from agent(s) {missing} "
                                    f"within {self.timeout_s} s") from None
-            if d.step == step and d.status != StepStatus.REQUESTED:
+            if d.status in (StepStatus.RESUMED, StepStatus.VEHICLE_RESUMED):
+                self._restarted(d, step, RunState.RUNNING, len(agents) + 1)
+            elif d.step == step and d.status in _STEP_END:
                 seen[d.agent] = d.status
         return {a for a, st in seen.items() if a != SUPPORTER_AGENT and st != StepStatus.OK}
 
-    def _wait_reports(self, agents: list[int]) -> dict[int, dict]:
+    def _restarted(self, d: StepDone, step: int, state: RunState, inboxes: int) -> None:
+        """A process came back from its checkpoint: note it; for an agent, re-publish the current tick
+        once its new inbox (and every other) hears the tick key."""
+        vehicle = d.status == StepStatus.VEHICLE_RESUMED
+        name = process_name(d.agent, vehicle=vehicle)
+        at = d.step if vehicle else step
+        self.restarts.append({"process": name, "step": at})
+        self._log(f"clock: {name} restarted from its checkpoint; step {at}")
+        if vehicle:
+            return
+        try:
+            self.bus.wait_for_subscribers(self.ep.tick_key, inboxes, self.timeout_s)
+        except BusTimeout:
+            raise ServiceError(f"clock: {name} resumed but fewer than {inboxes} inboxes hear the tick "
+                               f"after {self.timeout_s} s") from None
+        self.ep.tick(step, state)
+
+    def _wait_reports(self, agents: list[int], step: int) -> dict[int, dict]:
+        import time
+
         reports: dict[int, dict] = {}
+        deadline = time.monotonic() + self.timeout_s
         while set(agents) - set(reports):
             try:
-                agent, payload = self.ep.next_report(self.timeout_s)
+                agent, payload = self.ep.next_report(0.05)
             except BusTimeout:
                 missing = sorted(set(agents) - set(reports))
-                raise ServiceError(f"clock: no final report from agent(s) {missing}") from None
+                while True:  # a process restarted now still needs the FINISHED tick
+                    try:
+                        d = self.ep.next_done(0)
+                    except BusTimeout:
+                        break
+                    if d.status in (StepStatus.RESUMED, StepStatus.VEHICLE_RESUMED):
+                        self._restarted(d, step, RunState.FINISHED, len(missing) + 1)
+                if time.monotonic() > deadline:
+                    raise ServiceError(f"clock: no final report from agent(s) {missing}") from None
+                continue
             reports[agent] = json.loads(payload)
+            deadline = time.monotonic() + self.timeout_s
         return reports
 
     def result(self, reports: dict[int, dict], steps: int) -> RunResult:
@@ -499,6 +728,7 @@ class ClockService:
             link["models"] = spec.sc.links.to_json()
         res.extra["link"] = link
         res.extra["processes"] = True
+        res.extra["restarts"] = list(self.restarts)
         if self.rate_hz:
             lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]
             res.extra["timing"] = {

@@ -336,21 +336,63 @@ def cmd_launch(args: argparse.Namespace) -> int:
         check_run_id(args.run_id)
     except ValueError as exc:
         raise UserError(f"--run-id: {exc}") from None
-    specs = [replace(s, argv=_local_argv(s.argv)) for s in plan(args, topology="local")]
+    from services import checkpoint
+
     out = Path(args.out)
-    with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s) as sup:
+    state = out / "state"
+    checkpoint.clear(state)  # a restart must never load another run's state
+    # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
+    specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
+             for s in plan(args, topology="local")]
+    with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
+                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"}) as sup:
         rc = sup.wait()
     result = out / "result.json"
     if rc == 0 and result.exists():
         from services.tables import table1
 
-        data = json.loads(result.read_text())
+        data = reconcile_restarts(result, sup.restarts)
         seekers = [SimpleNamespace(cost=s["cost"], reached=s["reached"]) for s in data["seekers"]]
         row = SimpleNamespace(seekers=seekers, total_cost=data["total_cost"], cells_sent=data["cells_sent"])
         print(table1([(FRAMEWORK_LABELS.get(args.framework, args.framework), row)]))
         print(f"result: {result}  wire log: {out / 'wire.mcap'}  logs: {out / 'logs'}")
+        if data.get("restarts"):
+            print("restarts: " + ", ".join(f"{r['process']} (step {r['step']})" for r in data["restarts"]))
         return 0 if data.get("all_reached", False) else 1
     return rc
+
+
+def reconcile_restarts(result: Path, performed: Sequence[Mapping]) -> dict:
+    """result.json's ``restarts`` (what the clock learnt) made to agree with the restarts the supervisor
+    performed: one the clock never heard of (e.g. a vehicle restarted after its last exchange) is added
+    with ``"step": null``. Returns the (possibly rewritten) result."""
+    import json
+    from collections import Counter
+
+    data = json.loads(result.read_text())
+    listed = Counter(r["process"] for r in data.get("restarts", []))
+    missing = []
+    for r in performed:
+        if listed[r["process"]] > 0:
+            listed[r["process"]] -= 1
+        else:
+            missing.append({"process": r["process"], "step": None})
+    if missing:
+        data["restarts"] = list(data.get("restarts", [])) + missing
+        tmp = result.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        tmp.replace(result)
+    return data
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -366,6 +408,9 @@ def register(sub) -> None:
                    help="abort the run after S seconds of wall time (default: no limit)")
     p.add_argument("--grace-s", type=float, default=5.0, metavar="S",
                    help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
+    p.add_argument("--max-restarts", type=_non_negative_int, default=3, metavar="N",
+                   help="restart a service or vehicle that dies up to N times, from its checkpoint "
+                        "(default: %(default)s; the clock is never restarted)")
     p.set_defaults(func=cmd_launch)
 
     # No help=: Python 3.11 lists even a SUPPRESSed sub-command; without help it is not listed.

@@ -11,7 +11,11 @@ Output: every stdout/stderr line of a child goes to our stdout as
 ``[name] line`` and, unchanged, to ``out_dir/logs/<name>.log``.
 End: when the main process exits, the others get SIGTERM to their process
 group, then SIGKILL after ``grace_s``. A child that exits non-zero on its own
-(before we stop it) fails the run at once; each failure is one line on stderr.
+(before we stop it) fails the run at once — unless it is not the main process
+and has restarts left (``max_restarts`` per process): then it is started again
+with the same argv plus ``restart_env`` (``flysend launch``: "resume from your
+checkpoint"), its output appended to the same log, one line on stderr saying
+so, and an entry in :attr:`Supervisor.restarts`. Each failure is one line on stderr.
 SIGINT/SIGTERM of the launcher stops every child and gives 130/143; the
 wall-clock watchdog gives 124.
 
@@ -93,7 +97,8 @@ class Supervisor:
                  grace_s: float = 5, watchdog_s: float | None = None,
                  ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S, stdout: IO[str] | None = None,
                  stderr: IO[str] | None = None, environ: Mapping[str, str] | None = None,
-                 handle_signals: bool = True) -> None:
+                 handle_signals: bool = True, max_restarts: int = 0,
+                 restart_env: Mapping[str, str] | None = None) -> None:
         names = [s.name for s in specs]
         if len(set(names)) != len(names):
             raise ValueError(f"process names must be unique: {names}")
@@ -116,6 +121,11 @@ class Supervisor:
         self._old_handlers: dict[int, object] = {}
         self._deadline: float | None = None
         self._abort: tuple[int, str] | None = None  # (exit code, reason) ending the run early
+        self.max_restarts = int(max_restarts)
+        self.restart_env = dict(restart_env or {})
+        self.restarts: list[dict] = []
+        """One ``{"process", "status", "attempt"}`` per restart performed, in order."""
+        self._retired: list[_Child] = []  # dead children that were restarted (their logs close at the end)
         self.failures: list[str] = []
         self.returncode: int | None = None
         self.exit_codes: dict[str, int] = {}
@@ -169,11 +179,18 @@ class Supervisor:
             if spec.ready is not None:
                 self._await_ready(child)
 
-    def _spawn(self, spec: ProcessSpec) -> _Child:
-        log = open(self.out_dir / "logs" / f"{spec.name}.log", "wb")
+    def _spawn(self, spec: ProcessSpec, *, restart: bool = False) -> _Child:
+        path = self.out_dir / "logs" / f"{spec.name}.log"
+        if not restart:
+            path.write_bytes(b"")
+        # Append mode: a restarted child's lines follow its predecessor's, never over them.
+        log = open(path, "ab")
+        env = child_env(spec, self._environ)
+        if restart:
+            env.update(self.restart_env)
         try:
             proc = subprocess.Popen(
-                spec.argv, env=child_env(spec, self._environ), stdin=subprocess.DEVNULL,
+                spec.argv, env=env, stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, process_group=0,
                 preexec_fn=_child_setup(os.getpid()),
             )
@@ -261,7 +278,36 @@ class Supervisor:
     def _child_exited(self, child: _Child) -> None:
         rc = child.proc.returncode
         if rc != 0 and not child.stopping and self._abort is None:
+            if child.name != self.main and self._children.get(child.name) is child \
+                    and self._restarts_of(child.name) < self.max_restarts:
+                self._restart(child)
+                return
             self._abort = (1, f"{child.name}: {describe_status(rc)}")
+
+    def _restarts_of(self, name: str) -> int:
+        return sum(1 for r in self.restarts if r["process"] == name)
+
+    def _restart(self, child: _Child) -> None:
+        """Start a dead child again with ``restart_env`` (the same argv, the same log file)."""
+        status = describe_status(child.proc.returncode)
+        attempt = self._restarts_of(child.name) + 1
+        self._signal_group(child, signal.SIGKILL)  # whatever is left of its process group
+        for t in child.readers:  # its last lines first
+            t.join(timeout=2.0)
+        with self._lock:
+            child.log.close()
+            try:
+                self._err.write(f"flysend launch: {child.name} {status}; restarting it "
+                                f"({attempt} of {self.max_restarts})\n")
+                self._err.flush()
+            except (OSError, ValueError):
+                pass
+        self.restarts.append({"process": child.name, "status": status, "attempt": attempt})
+        self._retired.append(child)
+        try:
+            self._spawn(child.spec, restart=True)
+        except OSError as exc:
+            self._fail(f"{child.name}: could not restart {child.spec.argv[0]}: {exc.strerror or exc}", 1)
 
     def _fail(self, reason: str, code: int) -> None:
         self.failures.append(reason)
@@ -293,6 +339,7 @@ class Supervisor:
                 child.proc.wait()
         for child in children:
             self._signal_group(child, signal.SIGKILL)  # sweep what is left of each group
+        for child in children + self._retired:  # (a retired child's group was swept when it was restarted)
             for t in child.readers:
                 t.join(timeout=2.0)
             with self._lock:
