@@ -30,6 +30,10 @@ class StepStatus(IntEnum):
     FAILED = 2
     REQUESTED = 3
     """Mid-step: a seeker sent its path request (the radio may have lost it)."""
+    RESUMED = 4
+    """Not a step's end: the agent was restarted from its checkpoint of the end of step ``step``."""
+    VEHICLE_RESUMED = 5
+    """Not a step's end: the agent's vehicle was restarted from its checkpoint (noticed in step ``step``)."""
 
 
 Cell = tuple[int, int]

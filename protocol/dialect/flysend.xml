@@ -35,6 +35,12 @@
       <entry name="FLYSEND_STEP_STATUS_REQUESTED" value="3">
         <description>Not the end of the step: a seeker has sent its path request of the step (which the radio may lose), so the supporter may decide once every seeker has said so.</description>
       </entry>
+      <entry name="FLYSEND_STEP_STATUS_RESUMED" value="4">
+        <description>Not the end of a step: the agent's process was restarted and resumed from its checkpoint of the end of step STEP; the clock re-publishes the current tick, the peers re-send what it may have missed.</description>
+      </entry>
+      <entry name="FLYSEND_STEP_STATUS_VEHICLE_RESUMED" value="5">
+        <description>Not the end of a step: the agent's vehicle process was restarted and resumed from its checkpoint (noticed during step STEP); for the record only.</description>
+      </entry>
     </enum>
   </enums>
   <messages>

@@ -381,8 +381,12 @@ FLYSEND_STEP_STATUS_FAILED = 2
 enums["FLYSEND_STEP_STATUS"][2] = EnumEntry("FLYSEND_STEP_STATUS_FAILED", """The agent cannot go on (for example: no path to its goal).""")
 FLYSEND_STEP_STATUS_REQUESTED = 3
 enums["FLYSEND_STEP_STATUS"][3] = EnumEntry("FLYSEND_STEP_STATUS_REQUESTED", """Not the end of the step: a seeker has sent its path request of the step (which the radio may lose), so the supporter may decide once every seeker has said so.""")
-FLYSEND_STEP_STATUS_ENUM_END = 4
-enums["FLYSEND_STEP_STATUS"][4] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
+FLYSEND_STEP_STATUS_RESUMED = 4
+enums["FLYSEND_STEP_STATUS"][4] = EnumEntry("FLYSEND_STEP_STATUS_RESUMED", """Not the end of a step: the agent's process was restarted and resumed from its checkpoint of the end of step STEP; the clock re-publishes the current tick, the peers re-send what it may have missed.""")
+FLYSEND_STEP_STATUS_VEHICLE_RESUMED = 5
+enums["FLYSEND_STEP_STATUS"][5] = EnumEntry("FLYSEND_STEP_STATUS_VEHICLE_RESUMED", """Not the end of a step: the agent's vehicle process was restarted and resumed from its checkpoint (noticed during step STEP); for the record only.""")
+FLYSEND_STEP_STATUS_ENUM_END = 6
+enums["FLYSEND_STEP_STATUS"][6] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
