@@ -118,7 +118,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     try:
         for s in specs:
             endpoints.append(UdpEndpoint(s, allow_any_interface=args.allow_any_interface))
-        return _serve(vehicle, _framer(vehicle, args), endpoints, args.kind)
+        return _serve(vehicle, _framer(vehicle, args), endpoints, args.kind, _checkpoint(vehicle, args))
     finally:
         for e in endpoints:
             e.close()
@@ -138,7 +138,7 @@ def _framer(vehicle, args: argparse.Namespace):
     return VehicleFramer(vehicle, signing_key=key, signing_offset_s=signing_offset(time.time(), time.monotonic()))
 
 
-def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str) -> int:
+def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _Persist | None = None) -> int:
     stop = []
 
     def on_signal(signum, frame) -> None:
@@ -162,7 +162,12 @@ def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str) -> int:
                 e = socks[fd]
                 while (got := e.recv()) is not None:
                     data, addr = got
-                    for frame, broadcast in framer.feed(data, time.monotonic()):
+                    replies = framer.feed(data, time.monotonic())
+                    # Saved before answering: what a companion has seen is in the checkpoint.
+                    for f in persist.after_input(framer, bool(endpoints[0].peers)) if persist is not None else ():
+                        for other in endpoints:
+                            other.send(f)
+                    for frame, broadcast in replies:
                         if broadcast:
                             for other in endpoints:
                                 other.send(frame)
@@ -175,6 +180,69 @@ def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str) -> int:
     print(f"{kind} sysid {vehicle.sysid} counters {json.dumps(framer.counters(), sort_keys=True)}", flush=True)
     print(f"{kind} sysid {vehicle.sysid} stopped", flush=True)
     return 0
+
+
+# -- checkpoints (services/checkpoint.py): a killed vehicle restarts where it was ------------
+
+def vehicle_state(v) -> dict:
+    """Everything of a :class:`SimVehicle` that a restart must keep (position, arming, mission and
+    its progress, guided target, last lockstep step answered)."""
+    m = v.mission
+    return {"pos": v.pos, "armed": v.armed, "missions": {t: list(items) for t, items in m._missions.items()},
+            "current_seq": m.current_seq, "last_accepted": m._last_accepted,
+            "mission_running": v.mission_running, "mission_finished": v.mission_finished,
+            "mission_started": v._mission_started, "guided_target": v.guided_target,
+            "last_step": v.last_step, "ticks": v.ticks, "uploads": v.uploads, "intervals": dict(v._intervals)}
+
+
+def restore_vehicle(v, st: dict, now: float) -> None:
+    """Put a freshly built :class:`SimVehicle` back in the state :func:`vehicle_state` saved."""
+    m = v.mission
+    v.pos, v.armed = tuple(st["pos"]), st["armed"]
+    m._missions = {t: list(items) for t, items in st["missions"].items()}
+    m.current_seq, m._last_accepted = st["current_seq"], st["last_accepted"]
+    v.mission_running, v.mission_finished = st["mission_running"], st["mission_finished"]
+    v._mission_started, v.guided_target = st["mission_started"], st["guided_target"]
+    v.last_step, v.ticks, v.uploads, v._intervals = st["last_step"], st["ticks"], st["uploads"], dict(st["intervals"])
+    if v.last_step is not None:
+        # A repeated FLYSEND_STEP(last_step) is answered with the same observation, rebuilt.
+        obs = [v.mission_current(), v.local_position(now), v.global_position(now)]
+        v._last_obs = obs + v._codec.to_mavlink(v.sense(v.last_step))
+
+
+class _Persist:
+    """A vehicle's checkpoint: saved whenever handling input changed its state; on a restart,
+    loaded, and a STATUSTEXT saying so sent once a peer has been heard."""
+
+    def __init__(self, vehicle, checkpoint) -> None:
+        from services.checkpoint import VEHICLE_RESUMED_TEXT
+
+        self.vehicle, self.checkpoint = vehicle, checkpoint
+        self.announce: list = []
+        if checkpoint.resume and (st := checkpoint.load()) is not None:
+            restore_vehicle(vehicle, st, time.monotonic())
+            text = f"{VEHICLE_RESUMED_TEXT} at step {vehicle.last_step}"
+            self.announce = [vehicle.d.MAVLink_statustext_message(6, text.encode("ascii"))]  # MAV_SEVERITY_INFO
+            print(f"{vehicle.kind} sysid {vehicle.sysid} resumed from {checkpoint.path} "
+                  f"(step {vehicle.last_step}, cell {vehicle.pos})", flush=True)
+        self.last = vehicle_state(vehicle)
+
+    def after_input(self, framer, companion_heard: bool) -> list[bytes]:
+        st = vehicle_state(self.vehicle)
+        if st != self.last:
+            self.checkpoint.save(st)
+            self.last = st
+        if not companion_heard:
+            return []
+        out, self.announce = [framer.pack(m) for m in self.announce], []
+        return out
+
+
+def _checkpoint(vehicle, args: argparse.Namespace) -> _Persist | None:
+    from services.checkpoint import Checkpoint
+
+    ck = Checkpoint.from_env("uav" if args.kind == "uav" else f"ugv{args.seeker}")
+    return None if ck is None else _Persist(vehicle, ck)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
