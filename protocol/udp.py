@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from protocol.errors import UserError
 
 MAX_DATAGRAM = 65535
+MAX_PEERS = 16
+"""udpin: peers answered at most; a new one replaces the one heard from longest ago."""
 
 
 @dataclass(frozen=True)
@@ -55,10 +57,16 @@ def parse_udp_url(url: str, *, allow_any_interface: bool = False) -> UdpUrl:
 
 
 class UdpEndpoint:
-    """One UDP socket speaking to the peer(s) of one link URL."""
+    """One UDP socket speaking to the peer(s) of one link URL.
 
-    def __init__(self, url: str | UdpUrl, *, allow_any_interface: bool = False) -> None:
+    A ``udpin`` endpoint answers the ``max_peers`` peers heard from most
+    recently: a flood of datagrams from spoofed or ever-new source ports cannot
+    grow the list (nor the traffic every broadcast sends) without bound.
+    """
+
+    def __init__(self, url: str | UdpUrl, *, allow_any_interface: bool = False, max_peers: int = MAX_PEERS) -> None:
         self.spec = url if isinstance(url, UdpUrl) else parse_udp_url(url, allow_any_interface=allow_any_interface)
+        self.max_peers = max(1, int(max_peers))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.peers: list[tuple[str, int]] = []
         try:
@@ -106,8 +114,11 @@ class UdpEndpoint:
             data, addr = self.sock.recvfrom(MAX_DATAGRAM)
         except (BlockingIOError, ConnectionRefusedError, InterruptedError):
             return None
-        if self.spec.mode == "udpin" and addr not in self.peers:
-            self.peers.append(addr)
+        if self.spec.mode == "udpin" and (not self.peers or self.peers[-1] != addr):
+            if addr in self.peers:
+                self.peers.remove(addr)
+            self.peers.append(addr)  # most recent last
+            del self.peers[:-self.max_peers]
         return data, addr
 
     def wait(self, timeout_s: float) -> bool:

@@ -548,3 +548,25 @@ def test_the_fuzz_target_fails_loudly(monkeypatch, capsys):
 def test_the_committed_corpus_is_the_generated_one():
     """fuzz/corpus/ is what ``--write-corpus`` writes (real frames of today's dialect)."""
     assert sorted(CORPUS) == sorted(fz.seed_frames().values())
+
+
+def test_a_udpin_link_answers_a_bounded_number_of_peers():
+    """A flood from ever-new source ports keeps only the most recent peers (and the link still answers them)."""
+    from protocol.udp import UdpEndpoint
+
+    ep = UdpEndpoint("udpin:127.0.0.1:0", max_peers=3)
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(6)]
+    for s in senders:
+        s.bind(("127.0.0.1", 0))
+    try:
+        for s in [*senders, senders[1]]:  # senders[1] again: it becomes the newest
+            s.sendto(b"x", ("127.0.0.1", ep.local_port))
+            assert ep.wait(5) and ep.recv() is not None
+        assert ep.peers == [s.getsockname() for s in (senders[4], senders[5], senders[1])]
+        ep.send(b"hello")
+        for s in (senders[4], senders[5], senders[1]):
+            assert select.select([s], [], [], 5)[0] and s.recv(10) == b"hello"
+    finally:
+        ep.close()
+        for s in senders:
+            s.close()
