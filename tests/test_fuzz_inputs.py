@@ -41,7 +41,7 @@ from protocol.bus import MemoryBus
 from protocol.cells import CellCodec
 from protocol.codec import REJECTION_REASONS, Codec, Decoder
 from protocol.dialect import flysend
-from protocol.messages import MapCells, PathRequest, StepDone, StepStatus, StepTick
+from protocol.messages import MapCells, PathRequest, StepDone, StepTick
 from protocol.signing import SigningConfig, timestamp_from_seconds
 from sim_vehicles.vehicle import VehicleFramer
 
