@@ -584,11 +584,33 @@ class ClockService:
                                         metadata=run_metadata(spec.sc, spec.framework, spec.budget_cells,
                                                               spec.trial, spec.run_id))
         self.step_wall_s: list[float] = []
+        self._done_frames = 0  # frames taken from the step-report subscription
+        self._tap_done = 0  # step-report frames the recorder's tap has delivered
+
+    def _next_done(self, timeout: float) -> StepDone:
+        """The next StepDone of any agent (raises BusTimeout); counts the frames taken."""
+        while True:
+            key, frame = self.ep.done_sub.get(timeout)
+            self._done_frames += 1
+            for v in self.ep.decoder.feed(frame):
+                if isinstance(v, StepDone) and keys.parse_key(key)[1] == v.agent:
+                    return v
 
     def _record(self, step: int) -> None:
         from services.recording import STEP_NS
 
         frames = self.tap.drain()
+        self._tap_done += sum(1 for key, _ in frames if keys.parse_key(key)[0] == "done")
+        # Each step report reaches our two subscriptions one after the other: wait until the
+        # recorder has every report the clock acted on, so that each lands in its own step's chunk
+        # (what a publisher sent before its report is in the tap by then, too).
+        while self._tap_done < self._done_frames:
+            try:
+                key, frame = self.tap.get(self.timeout_s)
+            except BusTimeout:
+                break
+            frames.append((key, frame))
+            self._tap_done += keys.parse_key(key)[0] == "done"
         if self.writer is None:
             return
         for key, frame in frames:
@@ -645,7 +667,7 @@ class ClockService:
         seen: dict[int, int] = {}
         while set(agents) - set(seen):
             try:
-                d = self.ep.next_done(self.timeout_s)
+                d = self._next_done(self.timeout_s)
             except BusTimeout:
                 missing = sorted(set(agents) - set(seen))
                 raise ServiceError(f"clock: no step {step} report from agent(s) {missing} "
@@ -685,7 +707,7 @@ class ClockService:
                 missing = sorted(set(agents) - set(reports))
                 while True:  # a process restarted now still needs the FINISHED tick
                     try:
-                        d = self.ep.next_done(0)
+                        d = self._next_done(0)
                     except BusTimeout:
                         break
                     if d.status in (StepStatus.RESUMED, StepStatus.VEHICLE_RESUMED):

@@ -82,7 +82,8 @@ class Checkpoint:
         return cls(directory, name, resume=environ.get(RESUME_ENV, "") not in ("", "0"))
 
     def save(self, state: Any) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
+        if not self.saves:
+            self.directory.mkdir(parents=True, exist_ok=True)
         self.bytes = save(self.path, {"format": FORMAT, "name": self.name, "state": state})
         self.saves += 1
 

@@ -1,0 +1,335 @@
+"""Crashed processes: a real `flysend launch` survives SIGKILL of any service or vehicle, and its
+wire log survives SIGKILL of the recorder.
+
+Each launch test starts the launcher as a subprocess, waits for the clock's progress line
+``clock: step 10 recorded`` (never a sleep), SIGKILLs one child found in /proc by its
+command line, and checks: exit 0, every seeker at its goal, result.json's ``restarts``
+naming the killed process at a plausible step, the supervisor's restart line, the
+restarted process appending to its log, and no live process carrying the test's token.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from protocol import keys
+from protocol.codec import Decoder
+from protocol.dialect import flysend
+from protocol.errors import UserError
+from protocol.ids import SUPPORTER_AGENT
+from protocol.messages import MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
+from protocol.wirelog_read import read_log, recover
+from services import checkpoint
+from services.launch_plan import ProcessSpec
+from services.supervisor import Supervisor
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = "configs/terrain32.yaml"
+KILL_AT = 10
+LAUNCH_TIMEOUT_S = 150
+
+
+def _ppid(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def live_with_token(token: str) -> list[int]:
+    """Pids of live (not zombie) processes whose environment holds ``token``."""
+    needle = f"FLYSEND_TEST_TOKEN={token}".encode()
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            if needle not in Path(f"/proc/{d}/environ").read_bytes():
+                continue
+            state = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            out.append(int(d))
+    return out
+
+
+# How each launched process is recognised in /proc (its argv, see services/launch_plan.py).
+PATTERNS = {"clock": "service clock", "supporter": "service supporter", "uav": "sitl uav"}
+
+
+def pattern_of(name: str) -> str:
+    if name in PATTERNS:
+        return PATTERNS[name]
+    if name.startswith("seeker"):
+        return f"service seeker --seeker {name[6:]} "
+    return f"sitl ugv --seeker {name[3:]} "
+
+
+class Launch:
+    """`flysend launch` as a subprocess; its merged output read line by line on a thread."""
+
+    def __init__(self, out: Path, *extra: str) -> None:
+        self.token = uuid.uuid4().hex
+        self.out = out
+        env = dict(os.environ, FLYSEND_TEST_TOKEN=self.token, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "launch", "--config", CONFIG, "--framework", "milp1",
+             "--budget-cells", "9", "--out", str(out), "--watchdog-s", str(LAUNCH_TIMEOUT_S), *extra],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        self._q: queue.Queue[str | None] = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            self._q.put(line)
+        self._q.put(None)
+
+    def wait_for(self, regex: str, timeout: float = LAUNCH_TIMEOUT_S) -> re.Match:
+        pat = re.compile(regex)
+        limit = time.monotonic() + timeout
+        while True:
+            try:
+                line = self._q.get(timeout=max(0.0, limit - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(f"no line matching {regex!r}; output:\n{self.text()[-4000:]}") from None
+            if line is None:
+                raise AssertionError(f"launcher ended before {regex!r}; output:\n{self.text()[-4000:]}")
+            if m := pat.search(line):
+                return m
+
+    def pid_of(self, name: str) -> int:
+        pat = pattern_of(name)
+        for d in os.listdir("/proc"):
+            if d.isdigit() and _ppid(int(d)) == self.proc.pid:
+                try:
+                    argv = " ".join(Path(f"/proc/{d}/cmdline").read_text().split("\0"))
+                except OSError:
+                    continue
+                if pat in argv:
+                    return int(d)
+        raise AssertionError(f"no child process {name!r} ({pat!r})")
+
+    def finish(self) -> int:
+        try:
+            rc = self.proc.wait(timeout=LAUNCH_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+        # The reader thread has seen EOF once the launcher is gone and its pipe closed.
+        while self._q.get() is not None:
+            pass
+        return rc
+
+    def text(self) -> str:
+        return "".join(self.lines)
+
+
+def kill_mid_run(tmp_path: Path, name: str, *extra: str) -> tuple[Launch, int]:
+    lau = Launch(tmp_path / "out", *extra)
+    try:
+        lau.wait_for(rf"^\[clock\] clock: step {KILL_AT} recorded")
+        os.kill(lau.pid_of(name), signal.SIGKILL)
+        rc = lau.finish()
+    finally:
+        if lau.proc.poll() is None:
+            lau.proc.kill()
+            lau.proc.wait()
+    return lau, rc
+
+
+@pytest.mark.timeout(LAUNCH_TIMEOUT_S + 30)
+@pytest.mark.parametrize("name", ["supporter", "seeker2", "uav", "ugv1"])
+def test_a_killed_process_is_restarted_and_the_run_completes(tmp_path, name):
+    lau, rc = kill_mid_run(tmp_path, name)
+    out = lau.out
+    assert rc == 0, lau.text()[-4000:]
+    res = json.loads((out / "result.json").read_text())
+    assert res["all_reached"] and all(s["reached"] for s in res["seekers"])
+    # The clock learnt of the restart (RESUMED from a service, VEHICLE_RESUMED via a vehicle's
+    # companion) at a step after the kill and before the end.
+    restarts = res["restarts"]
+    assert [r["process"] for r in restarts] == [name], restarts
+    assert isinstance(restarts[0]["step"], int) and KILL_AT < restarts[0]["step"] <= res["steps"], restarts
+    assert f"flysend launch: {name} killed by SIGKILL; restarting it (1 of 3)" in lau.text()
+    assert f"restarts: {name} (step {restarts[0]['step']})" in lau.text()
+    # The restarted process appended to its predecessor's log and resumed from its checkpoint.
+    log = (out / "logs" / f"{name}.log").read_text()
+    assert log.count("ready") == 2 and "resumed from" in log, log
+    assert (out / "state" / f"{name}.pkl").exists()
+    assert live_with_token(lau.token) == []
+
+
+@pytest.mark.timeout(LAUNCH_TIMEOUT_S + 30)
+def test_a_killed_recorder_fails_the_run_and_its_wire_log_keeps_every_complete_step(tmp_path):
+    # --grace-s 1: a service whose clock vanished may take a while to leave its Zenoh session.
+    lau, rc = kill_mid_run(tmp_path, "clock", "--grace-s", "1")
+    assert rc != 0
+    assert "flysend launch: clock: killed by SIGKILL" in lau.text()
+    assert "restarting it" not in lau.text()  # the main process is never restarted
+    assert live_with_token(lau.token) == []
+    out = lau.out
+    assert not (out / "result.json").exists()
+    logged = [int(m) for m in re.findall(r"clock: step (\d+) recorded", (out / "logs" / "clock.log").read_text())]
+    assert logged and logged[-1] >= KILL_AT
+    log = read_log(out / "wire.mcap")
+    assert not log.complete and log.metadata["framework"] == "milp1"
+    by_step: dict[int, list] = {}
+    for r in log.records:
+        by_step.setdefault(r.step, []).append(r)
+    assert set(range(logged[-1] + 1)) <= set(by_step)
+
+    from services.config import load_config
+    from services.agents import RunSpec
+
+    sc = load_config(CONFIG)
+    spec = RunSpec(sc, "milp1", 9, sc.team, None, "run")
+    decoders: dict[str, Decoder] = {}
+    agents = [SUPPORTER_AGENT, *spec.seeker_ids]
+    for step in range(logged[-1] + 1):
+        # What one lockstep step carries (docs/hil.md): the tick, every agent's report, and for
+        # each active seeker its request, its REQUESTED and one map-cell message to it.
+        got: dict[tuple, int] = {}
+        for r in by_step[step]:
+            kind, ident = keys.parse_key(r.topic)
+            dec = decoders.setdefault(r.topic, Decoder(flysend, cell_codec=spec.cell_codec(),
+                                                       map_size=spec.map_size))
+            for v in dec.feed(r.data):
+                if isinstance(v, StepTick):
+                    tag = ("tick", v.step, v.state)
+                elif isinstance(v, StepDone):
+                    assert v.agent == ident
+                    tag = ("done", v.agent, v.step, v.status)
+                elif isinstance(v, PathRequest):
+                    tag = ("request", v.seeker, v.step)
+                elif isinstance(v, MapCells):
+                    tag = ("cells", v.seeker, v.step)
+                else:
+                    continue
+                got[tag] = got.get(tag, 0) + 1
+        assert got.get(("tick", step, RunState.RUNNING)) == 1, (step, got)
+        ends = {a: st for (kind, a, s, st) in (t for t in got if t[0] == "done")
+                if s == step and st in (StepStatus.OK, StepStatus.ARRIVED, StepStatus.FAILED)}
+        assert set(ends) == set(agents), (step, got)
+        for sid in spec.seeker_ids:
+            if ends[sid] == StepStatus.OK:
+                assert got.get(("request", sid, step)) == 1, (step, sid, got)
+                assert got.get(("done", sid, step, StepStatus.REQUESTED)) == 1, (step, sid, got)
+                assert got.get(("cells", sid, step)) == 1, (step, sid, got)
+    # `flysend log recover` turns the killed file into a finished one with the same messages.
+    n = recover(out / "wire.mcap", tmp_path / "recovered.mcap")
+    again = read_log(tmp_path / "recovered.mcap")
+    assert again.complete and n == len(log.records) == len(again.records)
+
+
+# ---------------------------------------------------------------- the pieces, fast
+
+def test_checkpoint_files_are_replaced_atomically(tmp_path, monkeypatch):
+    ck = checkpoint.Checkpoint(tmp_path / "state", "seeker1")
+    assert ck.load() is None
+    ck.save({"step": 1})
+    ck.save({"step": 2})
+    assert ck.load() == {"step": 2} and ck.saves == 2 and ck.bytes > 0
+    assert sorted(p.name for p in (tmp_path / "state").iterdir()) == ["seeker1.pkl"]  # no temporary left
+    # A write that dies half-way leaves the previous checkpoint in place.
+
+    def dying_replace(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint.os, "replace", dying_replace)
+    with pytest.raises(KeyboardInterrupt):
+        ck.save({"step": 3})
+    monkeypatch.undo()
+    assert ck.load() == {"step": 2}
+    checkpoint.clear(tmp_path / "state")
+    assert list((tmp_path / "state").iterdir()) == []
+
+
+def test_checkpoint_from_env_and_bad_files(tmp_path):
+    assert checkpoint.Checkpoint.from_env("uav", {}) is None
+    ck = checkpoint.Checkpoint.from_env("uav", {checkpoint.STATE_DIR_ENV: str(tmp_path)})
+    assert ck.path == tmp_path / "uav.pkl" and not ck.resume
+    assert checkpoint.Checkpoint.from_env("uav", {checkpoint.STATE_DIR_ENV: str(tmp_path),
+                                                  checkpoint.RESUME_ENV: "1"}).resume
+    ck.path.write_bytes(b"not a pickle")
+    with pytest.raises(UserError, match="uav.pkl"):
+        ck.load()
+    ck.path.write_bytes(pickle.dumps({"format": checkpoint.FORMAT, "name": "ugv1", "state": {}}))
+    with pytest.raises(UserError, match="not a format-1 checkpoint of uav"):
+        ck.load()
+
+
+CHILD = """\
+import os, sys
+name, mode, fifo = sys.argv[1:]
+resumed = os.environ.get("FLYSEND_RESUME") == "1"
+print(f"{name} start resumed={resumed}", flush=True)
+if mode == "die-once" and not resumed:
+    os.kill(os.getpid(), 9)
+if mode == "always-die":
+    sys.exit(3)
+with open(fifo, "w") as f:  # the main process ends when we got here
+    f.write("done")
+"""
+
+
+def _supervise(tmp_path, mode, max_restarts):
+    import io
+
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    env = {"PYTHONUNBUFFERED": "1"}
+    main = ProcessSpec("main", [sys.executable, "-c", f"print(open({str(fifo)!r}).read())"], env)
+    child = ProcessSpec("child", [sys.executable, str(script), "child", mode, str(fifo)], env)
+    stderr = io.StringIO()
+    with Supervisor([main, child], tmp_path, main="main", stdout=io.StringIO(), stderr=stderr,
+                    handle_signals=False, max_restarts=max_restarts, restart_env={"FLYSEND_RESUME": "1"},
+                    grace_s=1) as sup:
+        rc = sup.wait()
+    return rc, stderr.getvalue(), sup, (tmp_path / "logs" / "child.log").read_text()
+
+
+def test_supervisor_restarts_a_dead_child_with_the_restart_env(tmp_path):
+    rc, err, sup, log = _supervise(tmp_path, "die-once", 2)
+    assert rc == 0, err
+    assert "flysend launch: child killed by SIGKILL; restarting it (1 of 2)" in err
+    assert sup.restarts == [{"process": "child", "status": "killed by SIGKILL", "attempt": 1}]
+    # the same log file, appended to; the restarted one was told to resume
+    assert log == "child start resumed=False\nchild start resumed=True\n"
+
+
+def test_supervisor_restarts_are_bounded(tmp_path):
+    rc, err, sup, log = _supervise(tmp_path, "always-die", 2)
+    assert rc == 1
+    assert "restarting it (2 of 2)" in err and "restarting it (3 of" not in err
+    assert "flysend launch: child: exited with status 3" in err  # out of restarts: the run fails
+    assert [r["attempt"] for r in sup.restarts] == [1, 2]
+    assert log.count("start") == 3
+
+
+def test_the_main_process_is_never_restarted(tmp_path):
+    import io
+
+    env = {"PYTHONUNBUFFERED": "1"}
+    main = ProcessSpec("main", [sys.executable, "-c", "import os; os.kill(os.getpid(), 9)"], env)
+    stderr = io.StringIO()
+    with Supervisor([main], tmp_path, main="main", stdout=io.StringIO(), stderr=stderr, handle_signals=False,
+                    max_restarts=3) as sup:
+        rc = sup.wait()
+    assert rc != 0 and sup.restarts == [] and "restarting" not in stderr.getvalue()
