@@ -333,3 +333,180 @@ def test_the_main_process_is_never_restarted(tmp_path):
                     max_restarts=3) as sup:
         rc = sup.wait()
     assert rc != 0 and sup.restarts == [] and "restarting" not in stderr.getvalue()
+
+
+# ---------------------------------------------------------------- the re-synchronisation, in process
+
+class Crash(Exception):
+    """Stands for SIGKILL inside a service thread."""
+
+
+class StepLink:
+    """An in-process vehicle with the SITL's lockstep contract: a repeated observe(k) answers again
+    without moving (the test_agents WorldLink would move again)."""
+
+    def __init__(self, world, agent: int, start, n: int, kind: str) -> None:
+        self.world, self.agent, self.pos, self.n, self.kind = world, agent, start, n, kind
+        self.pending = None
+        self.path: list = []
+        self.last = None
+
+    def connect(self, timeout_s: float = 10.0) -> None:
+        pass
+
+    def observe(self, step: int):
+        from protocol.vehicle_link import VehicleObservation
+
+        if self.last is not None and self.last.step == step:
+            return self.last
+        if self.kind == "ugv" and self.pending is not None:
+            self.pos, self.pending = self.pending, None
+        elif self.kind == "uav" and self.path:
+            self.pos, _ = self.world.air_move(self.pos, self.path.pop(0))
+        self.last = VehicleObservation(step, self.pos, self.world.sense(self.agent, step, self.pos, self.n))
+        return self.last
+
+    def move(self, cell) -> bool:
+        new, ok = self.world.ground_move(self.pos, cell)
+        self.pending = cell if ok else None
+        return ok
+
+    def set_path(self, cells) -> None:
+        self.path = list(cells)
+
+    def close(self) -> None:
+        pass
+
+
+def _arm(svc, where: str, step: int) -> None:
+    """Make ``svc`` raise Crash (once) at ``where`` in step ``step``."""
+    fired: list[bool] = []
+
+    def once(hit: bool) -> None:
+        if hit and not fired:
+            fired.append(True)
+            raise Crash
+
+    if where == "observe":  # at the start of the step, before anything of it was sent
+        orig = svc.link.observe
+        svc.link.observe = lambda k: once(k == step) or orig(k)
+    elif where == "receive":  # a seeker that sent its request and waits for the supporter's cells
+        orig = svc._receive_until_supporter_done
+        svc._receive_until_supporter_done = lambda k: once(k == step) or orig(k)
+    elif where == "after_cells":  # a seeker that merged a step's map cells (from ``step`` on): they die with it
+        at_save = [0]
+        orig_end = svc._end_step
+
+        def end(k, st) -> None:
+            at_save[0] = svc.seeker.cells_received
+            orig_end(k, st)
+
+        svc._end_step = end
+        orig = svc.link.move
+        svc.link.move = lambda c: once(svc.observed >= step and svc.seeker.cells_received > at_save[0]) or orig(c)
+    elif where == "set_path":  # the supporter after sending the step's cells, before its checkpoint
+        orig = svc.link.set_path
+        svc.link.set_path = lambda cells: once(svc.observed == step) or orig(cells)
+    elif where == "after_save":  # checkpoint written, report not yet published
+        orig = svc.clock.done
+        ends = (StepStatus.OK, StepStatus.ARRIVED, StepStatus.FAILED)
+        svc.clock.done = lambda k, st=None: once(k == step and st in ends) or orig(k, st)
+    else:
+        raise ValueError(where)
+
+
+def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
+    from protocol.bus import MemoryBus
+    from services.agents import ClockService, SeekerService, SupporterService
+    from sim_vehicles.world import World
+
+    sc = spec.sc
+    bus = MemoryBus()
+    world = World(sc.occ, sc.params.phi_obs)
+    logged: list[str] = []
+    clock = ClockService(spec, bus, None, timeout_s=20, wire_log=False, log=logged.append)
+
+    def make(name: str, link, resume: bool):
+        ck = checkpoint.Checkpoint(state_dir, name, resume=resume)
+        if name == "supporter":
+            return SupporterService(spec, bus, link, timeout_s=20, checkpoint=ck)
+        return SeekerService(spec, int(name[6:]), bus, link, timeout_s=20, checkpoint=ck)
+
+    links = {"supporter": StepLink(world, 0, spec.team.supporter, sc.params.n_h, "uav")}
+    for sid in spec.seeker_ids:
+        links[f"seeker{sid}"] = StepLink(world, sid, spec.team.seekers[sid - 1][0], sc.params.n_s, "ugv")
+    errors: list[BaseException] = []
+    crashed: list[str] = []
+
+    def main(name: str) -> None:
+        svc = make(name, links[name], False)
+        if name == victim:
+            _arm(svc, where, step)
+        try:
+            try:
+                svc.run()
+            except Crash:
+                crashed.append(name)
+                svc.inbox.close()  # the process is gone: so is its subscription
+                make(name, links[name], True).run()
+        except Exception as exc:  # noqa: BLE001 - reported by the test
+            errors.append(exc)
+
+    threads = [threading.Thread(target=main, args=(n,), daemon=True) for n in links]
+    for t in threads:
+        t.start()
+    try:
+        res = clock.run()
+    finally:
+        for t in threads:
+            t.join(20)
+        bus.close()
+    assert not errors, errors
+    assert crashed == [victim]
+    return res, clock, logged
+
+
+@pytest.fixture(scope="module")
+def maze_ref():
+    from services.agents import RunSpec
+    from services.cmd_run import make_transport
+    from services.config import load_config
+    from services.simulator import run_simulation
+
+    sc = load_config("configs/maze30.yaml")
+    spec = RunSpec(sc, "milp1", 9, sc.team, None, "restarts")
+    return spec, run_simulation(sc, "milp1", 9, transport=make_transport(sc, "milp1", 9, sc.team))
+
+
+def _same(a, b) -> None:
+    assert [s.cost for s in a.seekers] == [s.cost for s in b.seekers]
+    assert [s.trajectory for s in a.seekers] == [s.trajectory for s in b.seekers]
+    assert [s.cells_received for s in a.seekers] == [s.cells_received for s in b.seekers]
+    assert a.cells_sent == b.cells_sent and a.steps == b.steps
+    assert a.supporter_trajectory == b.supporter_trajectory
+
+
+@pytest.mark.parametrize("victim,where", [
+    ("supporter", "observe"), ("supporter", "set_path"), ("supporter", "after_save"),
+    ("seeker1", "observe"), ("seeker1", "after_save"),
+])
+def test_a_restart_that_loses_nothing_gives_the_uninterrupted_run(maze_ref, tmp_path, victim, where):
+    """Killed before anything of the step left, or after its checkpoint, or (the supporter) after
+    sending cells it then sends again under the same seqs: the run's numbers are unchanged."""
+    spec, ref = maze_ref
+    res, clock, logged = run_with_a_crash(spec, tmp_path, victim, where, 5)
+    _same(ref, res)
+    assert clock.restarts == [{"process": victim, "step": 5}], logged
+
+
+@pytest.mark.parametrize("where", ["receive", "after_cells"])
+def test_a_seeker_killed_mid_step_still_reaches_its_goal(maze_ref, tmp_path, where):
+    """Killed after its request left (the supporter may have decided with it, and its cells may reach
+    the dead process or the new one), or after merging cells that die with it: the run completes;
+    cells that died with it come back by reliable delivery (no ack: they return to the candidates)."""
+    spec, ref = maze_ref
+    res, clock, _ = run_with_a_crash(spec, tmp_path, "seeker2", where, 5)
+    assert res.all_reached
+    assert [r["process"] for r in clock.restarts] == ["seeker2"] and clock.restarts[0]["step"] >= 5
+    if where == "after_cells":
+        assert res.extra["link"]["cells_resent"] > 0
