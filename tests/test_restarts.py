@@ -510,3 +510,68 @@ def test_a_seeker_killed_mid_step_still_reaches_its_goal(maze_ref, tmp_path, whe
     assert [r["process"] for r in clock.restarts] == ["seeker2"] and clock.restarts[0]["step"] >= 5
     if where == "after_cells":
         assert res.extra["link"]["cells_resent"] > 0
+
+
+# ---------------------------------------------------------------- vehicle checkpoints
+
+@pytest.mark.parametrize("kind", ["uav", "ugv"])
+def test_a_restored_vehicle_carries_on_exactly_where_the_original_was(kind):
+    """vehicle_state -> pickle -> restore_vehicle into a freshly built vehicle: a repeated tick is
+    answered as before, and the next ticks (the mission / guided target in flight) move both alike."""
+    from protocol.ids import agent_sysid
+    from services.config import load_config
+    from sim_vehicles.links import InProcessVehicleLink
+    from sim_vehicles.sitl import restore_vehicle, scenario_cell_frame, vehicle_state
+    from sim_vehicles.vehicle import SimVehicle
+    from sim_vehicles.world import World
+
+    sc = load_config("configs/maze30.yaml")
+    p = sc.params
+    agent = 0 if kind == "uav" else 1
+    start = sc.team.supporter if kind == "uav" else sc.team.seekers[0][0]
+
+    def build():
+        return SimVehicle(kind, agent_sysid(agent), World(sc.occ, p.phi_obs), start,
+                          p.n_h if kind == "uav" else p.n_s, scenario_cell_frame(sc), phi_max=p.phi_max)
+
+    a = build()
+    link = InProcessVehicleLink(a)
+    link.connect()
+    link.observe(0)
+    if kind == "uav":
+        x, y = start
+        link.set_path([(x + 1, y), (x + 2, y), (x + 3, y), (x + 3, y + 1), (x + 3, y + 2)])
+    for k in range(1, 3):
+        link.observe(k)
+    if kind == "ugv":
+        obs = link.observe(2)
+        free = [c for c in [(obs.position[0] + 1, obs.position[1]), (obs.position[0], obs.position[1] + 1),
+                            (obs.position[0] - 1, obs.position[1]), (obs.position[0], obs.position[1] - 1)]
+                if 0 <= c[0] < sc.width and 0 <= c[1] < sc.height and sc.occ[c[1], c[0]] <= p.phi_obs]
+        assert link.move(free[0])
+    b = build()
+    restore_vehicle(b, pickle.loads(pickle.dumps(vehicle_state(a))), 0.0)
+    assert vehicle_state(b) == vehicle_state(a)
+    other = InProcessVehicleLink(b)
+    again = other.observe(2)  # the repeated tick: the same answer, no motion
+    assert (again.position, again.patch) == (link.observe(2).position, link.observe(2).patch)
+    seen = {again.position}
+    for k in range(3, 7):
+        oa, ob = link.observe(k), other.observe(k)
+        assert (oa.position, oa.patch) == (ob.position, ob.patch), k
+        seen.add(ob.position)
+    assert len(seen) > 1  # the restored vehicle moved on (mission / guided target kept)
+    assert vehicle_state(b) == vehicle_state(a)
+
+
+def test_the_launcher_adds_restarts_the_clock_never_heard_of(tmp_path):
+    from services.launch_plan import reconcile_restarts
+
+    result = tmp_path / "result.json"
+    result.write_text(json.dumps({"all_reached": True, "restarts": [{"process": "seeker2", "step": 11}]}))
+    performed = [{"process": "seeker2", "status": "killed by SIGKILL", "attempt": 1},
+                 {"process": "ugv1", "status": "killed by SIGKILL", "attempt": 1}]
+    data = reconcile_restarts(result, performed)
+    assert data["restarts"] == [{"process": "seeker2", "step": 11}, {"process": "ugv1", "step": None}]
+    assert json.loads(result.read_text()) == data
+    assert reconcile_restarts(result, performed) == data  # nothing more to add
