@@ -462,7 +462,7 @@ def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
             t.join(20)
         bus.close()
     assert not errors, errors
-    assert crashed == [victim]
+    assert crashed == ([victim] if victim else [])
     return res, clock, logged
 
 
@@ -575,3 +575,35 @@ def test_the_launcher_adds_restarts_the_clock_never_heard_of(tmp_path):
     assert data["restarts"] == [{"process": "seeker2", "step": 11}, {"process": "ugv1", "step": None}]
     assert json.loads(result.read_text()) == data
     assert reconcile_restarts(result, performed) == data  # nothing more to add
+
+
+def test_a_vehicle_call_that_fails_once_is_repeated_after_a_new_hello(maze_ref, tmp_path, monkeypatch):
+    """What a mission upload to a just-restarted UAV looks like (it answers MISSION_ERROR to items of an
+    upload it no longer knows): the supporter reconnects and uploads again; nothing else changes."""
+    from protocol.vehicle_link import VehicleLinkError
+    from services.agents import SupporterService
+
+    spec, ref = maze_ref
+    calls = {"connect": 0, "failed": 0}
+    real_init = SupporterService.__init__
+
+    def init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        link, orig_set, orig_connect = self.link, self.link.set_path, self.link.connect
+
+        def set_path(cells):
+            if self.observed == 5 and not calls["failed"]:
+                calls["failed"] += 1
+                raise VehicleLinkError("mission upload failed: refused by the vehicle: MAV_MISSION_RESULT 1")
+            orig_set(cells)
+
+        def connect(timeout_s=10.0):
+            calls["connect"] += 1
+            orig_connect(timeout_s)
+
+        link.set_path, link.connect = set_path, connect
+
+    monkeypatch.setattr(SupporterService, "__init__", init)
+    res, clock, _ = run_with_a_crash(spec, tmp_path, None, "", 0)
+    _same(ref, res)
+    assert calls == {"connect": 1, "failed": 1} and clock.restarts == []
