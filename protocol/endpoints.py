@@ -132,6 +132,8 @@ class ClockEndpoint:
         self.decoder = Decoder(flysend, cell_codec=cell_codec, map_size=map_size, signing=kw.get("signing"))
         self.done_sub = bus.subscribe(keys.all_done(run))
         self.report_sub = bus.subscribe(keys.all_reports(run))
+        self.signing = kw.get("signing")
+        self.report_rejections = 0
         self.tick_key = keys.tick_key(run)
 
     def tick(self, step: int, state=None) -> None:
@@ -150,9 +152,21 @@ class ClockEndpoint:
                 if isinstance(v, StepDone) and keys.parse_key(key)[1] == v.agent:
                     return v
 
-    def next_report(self, timeout: float) -> tuple[int, bytes]:
-        key, payload = self.report_sub.get(timeout)
-        return keys.parse_key(key)[1], payload
+    def next_report(self, timeout: float) -> tuple[int, dict]:
+        """The next valid final report ``(agent, report)``; anything else is dropped and counted.
+
+        Reports are JSON, not MAVLink, so they are checked here: a JSON object
+        whose ``agent`` is the key's, and — with a signing key — inside an
+        HMAC-SHA256 envelope made with that key (see :func:`seal_report`).
+        """
+        while True:
+            key, payload = self.report_sub.get(timeout)
+            agent = keys.parse_key(key)[1]
+            report = open_report(payload, self.run, agent, self.signing)
+            if report is None:
+                self.report_rejections += 1
+                continue
+            return agent, report
 
 
 class AgentClock:
@@ -177,4 +191,42 @@ class AgentClock:
             self.bus.publish(self.done_key, frame)
 
     def report(self, payload: bytes) -> None:
-        self.bus.publish(keys.report_key(self.run, self.agent), payload)
+        self.bus.publish(keys.report_key(self.run, self.agent), seal_report(payload, self.run, self.agent,
+                                                                             self.codec.signing))
+
+
+def _report_mac(key: bytes, run: str, agent: int, body: bytes) -> str:
+    import hashlib
+    import hmac
+
+    return hmac.new(bytes(key), f"{run}/{agent}/".encode() + body, hashlib.sha256).hexdigest()
+
+
+def seal_report(payload: bytes, run: str, agent: int, signing: SigningConfig | None) -> bytes:
+    """A final report for the bus: as it is, or with a signing key in an HMAC envelope."""
+    if signing is None:
+        return payload
+    import json
+
+    return json.dumps({"body": payload.decode(), "mac": _report_mac(signing.key, run, agent, payload)}).encode()
+
+
+def open_report(payload: bytes, run: str, agent: int | None, signing: SigningConfig | None) -> dict | None:
+    """The report in ``payload`` if it is valid (see :meth:`ClockEndpoint.next_report`), else None."""
+    import hmac
+    import json
+
+    try:
+        doc = json.loads(payload)
+        if signing is not None:
+            if not isinstance(doc, dict) or set(doc) != {"body", "mac"} or not isinstance(doc["body"], str):
+                return None
+            body = doc["body"].encode()
+            if not hmac.compare_digest(str(doc["mac"]), _report_mac(signing.key, run, agent, body)):
+                return None
+            doc = json.loads(body)
+    except (ValueError, UnicodeError, TypeError):
+        return None
+    if not isinstance(doc, dict) or doc.get("agent") != agent:
+        return None
+    return doc

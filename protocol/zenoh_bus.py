@@ -98,6 +98,23 @@ class ZenohBus(Bus):
                     self._pubs[key] = pub
         return pub
 
+    def release(self, prefix: str) -> int:
+        """Undeclare the cached publishers of keys under ``prefix`` (a finished run's ``flysend/<run>/``).
+
+        A long-lived session that serves run after run would otherwise keep every
+        run's publishers declared, in this process and in its peers' routing tables.
+        Returns how many were released.
+        """
+        with self._lock:
+            gone = [k for k in self._pubs if k.startswith(prefix)]
+            pubs = [self._pubs.pop(k) for k in gone]
+        for pub in pubs:
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        return len(pubs)
+
     def publish(self, key: str, frame: bytes) -> None:
         if self._closed:
             raise BusClosed("publish on a closed ZenohBus")

@@ -24,7 +24,7 @@ from protocol.bus import Bus, BusTimeout
 from protocol.cells import CellCodec, cell_bits
 from protocol.codec import Decoder
 from protocol.dialect import flysend
-from protocol.endpoints import AgentClock, ClockEndpoint, SeekerEndpoint, SupporterEndpoint
+from protocol.endpoints import AgentClock, ClockEndpoint, SeekerEndpoint, SupporterEndpoint, open_report
 from protocol.faults import FaultyBus, LinkPlan
 from protocol.ids import SUPPORTER_AGENT
 from protocol.messages import CellsAck, MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
@@ -614,8 +614,13 @@ class ClockService:
         if self.writer is None:
             return
         for key, frame in frames:
-            if keys.parse_key(key)[0] == "report":
-                self.writer._add_json(key, "flysend.Report", {"type": "object"}, json.loads(frame), step * STEP_NS, step)
+            kind, agent = keys.parse_key(key)
+            if kind == "report":
+                report = open_report(frame, self.spec.run_id, agent, self.ep.signing)
+                if report is None:
+                    self.writer.log_rejection(key, "bad_report", frame, step * STEP_NS, step)
+                else:
+                    self.writer._add_json(key, "flysend.Report", {"type": "object"}, report, step * STEP_NS, step)
             else:
                 self.writer.log_frame(key, frame, step * STEP_NS, step)
         self.writer.end_step(step)
@@ -715,7 +720,7 @@ class ClockService:
                 if time.monotonic() > deadline:
                     raise ServiceError(f"clock: no final report from agent(s) {missing}") from None
                 continue
-            reports[agent] = json.loads(payload)
+            reports[agent] = payload  # validated (and authenticated when signing) by the endpoint
             deadline = time.monotonic() + self.timeout_s
         return reports
 

@@ -47,8 +47,9 @@ def cmd_loss_sweep(args: argparse.Namespace) -> int:
             link = r.get("link") or {}
             rows.append({"loss": rate, "framework": rec["framework"], "trial": rec["trial"],
                          "status": rec["status"], "total_cost": r.get("total_cost"),
-                         "cells_sent": r.get("cells_sent"), "cells_resent": link.get("cells_resent"),
-                         "cells_delivered": link.get("cells_delivered"), "frames_lost": link.get("frames_lost"),
+                         # a perfect link's fast path counts no radio frames: none were lost
+                         "cells_sent": r.get("cells_sent"), "cells_resent": link.get("cells_resent", 0),
+                         "cells_delivered": link.get("cells_delivered"), "frames_lost": link.get("frames_lost", 0),
                          "all_reached": r.get("all_reached")})
         print(f"loss {rate:g}: {res.planned} runs ({res.ran} run now, {res.reused} reused, "
               f"{res.failed} failed, {res.unreached} unreached)")

@@ -130,9 +130,13 @@ def run_once(sc, team, trial: int, framework: str, budget: int, rate_hz: float |
     finally:
         for t in threads:
             t.join(timeout_s)
-        # The sessions stay; this run's subscriptions go.
+        # The sessions stay; this run's subscriptions and publishers go.
         for s in [svc.inbox for svc in services] + [clock.tap, clock.ep.done_sub, clock.ep.report_sub]:
             s.close()
+        from protocol.keys import run_prefix
+
+        for b in buses:
+            b.release(run_prefix(spec.run_id) + "/")
     wall = time.perf_counter() - t0
     steps = res.steps
     out = {"trial": trial, "mode": "free-running" if rate_hz else "lockstep", "steps": steps,

@@ -461,8 +461,6 @@ def test_garbage_on_every_key_changes_no_run(maze, clean_runs, framework, signin
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason="services/agents.py ClockService._wait_reports json.loads a report "
-                   "payload unchecked (report keys carry JSON, not signed MAVLink): garbage there stops the clock")
 def test_garbage_on_the_report_keys_changes_no_run(maze, clean_runs, run_id):
     from services.agents import RunSpec
 
