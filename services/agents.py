@@ -554,8 +554,9 @@ class ClockService:
                  wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None,
                  log=None, progress_every: int = 10) -> None:
         """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
-        free-running for hardware in the loop — tick k is due at t0 + k / rate on the
-        wall clock ``now`` (passed in), and the step jitter is reported.
+        free-running for hardware in the loop — tick k is due one period after tick
+        k - 1's due time on the wall clock ``now`` (passed in); a step that overruns its
+        period is counted and the schedule slips. Jitter = |tick time - due time|.
 
         ``log(line)`` gets one line per restart learnt of and ``step K recorded``
         every ``progress_every`` steps (0: never); default: print to stdout."""
@@ -640,12 +641,17 @@ class ClockService:
                 if step == max_steps:
                     break
                 if self.rate_hz:
-                    due = t0 + step / self.rate_hz
+                    period = 1.0 / self.rate_hz
+                    due = t0 + step * period
                     now = self._now()
                     if now < due:
                         self._sleep(due - now)
-                    elif step and now - due > 0.5 / self.rate_hz:
-                        self.overruns += 1  # the previous step took longer than its period
+                    elif step and now - due > 0.5 * period:
+                        # The previous step took longer than its period: count it and slip
+                        # the schedule (as a real-time loop does) rather than pile up lateness.
+                        self.overruns += 1
+                        t0 = now - step * period
+                        due = now
                     self.tick_times.append(self._now() - due)
                 self.ep.tick(step)
                 out = self._wait_done(step, agents)
