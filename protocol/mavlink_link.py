@@ -366,7 +366,11 @@ class MavlinkCompanion(VehicleLink):
                 self._run_mission_op(self._mission.start_clear(self.clock()), "mission clear")
                 self.loaded, self.mission_seq, self.mission_running = [], None, False
             return
-        if remaining == cells:
+        # The loaded mission already continues with these cells (as far as both go, and
+        # at least half of them are still loaded): the vehicle flies on, nothing to
+        # upload. The caller sets the path every step, so a divergence is caught in time.
+        common = min(len(remaining), len(cells))
+        if remaining == cells or (2 * common >= len(cells) and remaining[:common] == cells[:common]):
             if not self.mission_running:
                 self._start_mission(cur, len(self.loaded) - 1)
             return

@@ -353,7 +353,7 @@ class SeekerService(_Service):
                     self.steps += 1
                     self._pending = None
                 if not s.failed:
-                    s.observe(obs.patch.cells())
+                    s.observe_patch(obs.patch)
                 s.check_status()
             if tick.state != RunState.RUNNING:
                 break
@@ -438,7 +438,7 @@ class SupporterService(_Service):
                         raise ServiceError(f"supporter: vehicle at {obs.position}, expected {self._pending}")
                     sup.moved(obs.position)
                     self._pending = None
-                sup.observe(obs.patch.cells())
+                sup.observe_patch(obs.patch)
             if tick.state != RunState.RUNNING:
                 break
             requests, active = self._wait_seekers(k)
