@@ -63,15 +63,20 @@ def run_services(spec: RunSpec, bus_factory, out=None):
         start = spec.team.seekers[sid - 1][0]
         services.append(SeekerService(spec, sid, bus(), WorldLink(world, sid, start, spec.sc.params.n_s, "ugv"),
                                       timeout_s=20))
+    return drive(clock, [s.run for s in services], lambda: [b.close() for b in buses])
+
+
+def drive(clock, mains, close):
+    """Run each of ``mains`` in a thread and the clock here; then ``close()``; fail on any error."""
     errors = []
 
-    def main(svc):
+    def wrap(fn):
         try:
-            svc.run()
+            fn()
         except Exception as exc:  # noqa: BLE001 - reported by the test
             errors.append(exc)
 
-    threads = [threading.Thread(target=main, args=(s,), daemon=True) for s in services]
+    threads = [threading.Thread(target=wrap, args=(fn,), daemon=True) for fn in mains]
     for t in threads:
         t.start()
     try:
@@ -79,8 +84,7 @@ def run_services(spec: RunSpec, bus_factory, out=None):
     finally:
         for t in threads:
             t.join(20)
-        for b in buses:
-            b.close()
+        close()
     assert not errors, errors
     return res
 

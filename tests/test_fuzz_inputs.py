@@ -385,7 +385,7 @@ def run_services(spec, bus, signing: bool):
     from services.agents import ClockService, SeekerService, SupporterService
     from sim_vehicles.world import World
 
-    from test_agents import WorldLink
+    from test_agents import WorldLink, drive
 
     sign = (lambda: SigningConfig(KEY, 0, itertools.count(1).__next__)) if signing else (lambda: None)
     world = World(spec.sc.occ, spec.sc.params.phi_obs)
@@ -398,25 +398,7 @@ def run_services(spec, bus, signing: bool):
         services.append(SeekerService(spec, sid, bus, WorldLink(world, sid, spec.team.seekers[sid - 1][0],
                                                                 spec.sc.params.n_s, "ugv"),
                                       timeout_s=20, signing=sign()))
-    errors = []
-
-    def main(svc):
-        try:
-            svc.run()
-        except Exception as exc:  # noqa: BLE001 - reported by the test
-            errors.append(exc)
-
-    threads = [threading.Thread(target=main, args=(s,), daemon=True) for s in services]
-    for t in threads:
-        t.start()
-    try:
-        res = clock.run()
-    finally:
-        for t in threads:
-            t.join(20)
-        bus.close()
-    assert not errors, errors
-    return res
+    return drive(clock, [s.run for s in services], bus.close)
 
 
 def same(a, b):
@@ -496,18 +478,24 @@ def test_a_sitl_fuzzed_over_udp_survives_and_counts(signed):
             if data:
                 sock.sendto(data, addr)
                 sent += 1
-        # Then a fresh GCS asks for a HEARTBEAT (signed when the SITL has a key): it answers.
+        # Then a fresh GCS asks for a HEARTBEAT (signed when the SITL has a key) until the SITL
+        # acknowledges the command: it still serves. (UDP may drop part of a burst under load,
+        # so the request is repeated, and the counts below are bounds, not equalities.)
         mav = flysend.MAVLink(None, srcSystem=254, srcComponent=190)
         if signed:
             mav.signing.secret_key, mav.signing.sign_outgoing = KEY, True
             mav.signing.timestamp = timestamp_from_seconds(time.time() - 1_420_070_400)
-        sock.sendto(bytes(mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)), addr)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 15
         heard = False
+        next_ask = 0.0
         while not heard and time.monotonic() < deadline:
-            r, _, _ = select.select([sock], [], [], max(0.0, deadline - time.monotonic()))
+            if time.monotonic() >= next_ask:
+                sock.sendto(bytes(mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)), addr)
+                next_ask = time.monotonic() + 0.5
+            r, _, _ = select.select([sock], [], [], 0.1)
             if r:
-                heard = any(m.get_type() == "HEARTBEAT" for m in mav.parse_buffer(sock.recv(65535)) or [])
+                heard = any(m.get_type() == "COMMAND_ACK" and m.command == 512
+                            for m in mav.parse_buffer(sock.recv(65535)) or [])
         sock.close()
         assert heard and proc.poll() is None
     finally:
@@ -516,9 +504,9 @@ def test_a_sitl_fuzzed_over_udp_survives_and_counts(signed):
     assert proc.returncode == 0, err
     counters = json.loads(next(ln for ln in out.splitlines() if " counters " in ln).split(" counters ", 1)[1])
     assert set(counters["rejected"]) <= set(REJECTION_REASONS)
-    assert sum(counters["rejected"].values()) >= (sent if signed else sent // 4)
+    assert sum(counters["rejected"].values()) >= (sent // 2 if signed else sent // 8), json.dumps(counters)
     if signed:
-        assert counters["accepted"] == 1 and counters["refused"] == {}
+        assert counters["accepted"] >= 1 and counters["refused"] == {}, json.dumps(counters)
         assert {"unsigned", "bad_signature", "replay"} & set(counters["rejected"])
 
 

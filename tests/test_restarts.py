@@ -435,7 +435,6 @@ def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
     links = {"supporter": StepLink(world, 0, spec.team.supporter, sc.params.n_h, "uav")}
     for sid in spec.seeker_ids:
         links[f"seeker{sid}"] = StepLink(world, sid, spec.team.seekers[sid - 1][0], sc.params.n_s, "ugv")
-    errors: list[BaseException] = []
     crashed: list[str] = []
 
     def main(name: str) -> None:
@@ -443,25 +442,15 @@ def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
         if name == victim:
             _arm(svc, where, step)
         try:
-            try:
-                svc.run()
-            except Crash:
-                crashed.append(name)
-                svc.inbox.close()  # the process is gone: so is its subscription
-                make(name, links[name], True).run()
-        except Exception as exc:  # noqa: BLE001 - reported by the test
-            errors.append(exc)
+            svc.run()
+        except Crash:
+            crashed.append(name)
+            svc.inbox.close()  # the process is gone: so is its subscription
+            make(name, links[name], True).run()
 
-    threads = [threading.Thread(target=main, args=(n,), daemon=True) for n in links]
-    for t in threads:
-        t.start()
-    try:
-        res = clock.run()
-    finally:
-        for t in threads:
-            t.join(20)
-        bus.close()
-    assert not errors, errors
+    from test_agents import drive
+
+    res = drive(clock, [lambda n=n: main(n) for n in links], bus.close)
     assert crashed == ([victim] if victim else [])
     return res, clock, logged
 
