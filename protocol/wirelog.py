@@ -75,6 +75,10 @@ def stringify_metadata(metadata: Mapping[str, object]) -> dict[str, str]:
     return out
 
 
+REPORT_SCHEMA_NAME = "flysend.Report"
+REPORT_SCHEMA = {"type": "object", "description": "An agent's final report of a run (services.agents)."}
+
+
 class WireLogWriter:
     """Writes the wire log of one run (see the module docstring for the layout).
 
@@ -147,6 +151,10 @@ class WireLogWriter:
     def log_frame(self, key: str, frame: bytes, log_time_ns: int, step: int) -> None:
         """Log one raw MAVLink 2 frame seen on bus key / link ``key``."""
         self._add(self._channel(key, MAVLINK2_ENCODING), log_time_ns, step, bytes(frame))
+
+    def log_report(self, key: str, report: dict, log_time_ns: int, step: int) -> None:
+        """Log an agent's final report (validated JSON) on its report key."""
+        self._add_json(key, REPORT_SCHEMA_NAME, REPORT_SCHEMA, report, log_time_ns, step)
 
     def log_rejection(self, key: str, reason: str, frame: bytes, log_time_ns: int, step: int) -> None:
         """Log a frame dropped by a receiver on ``key`` with its rejection ``reason``."""

@@ -621,7 +621,7 @@ class ClockService:
                 if report is None:
                     self.writer.log_rejection(key, "bad_report", frame, step * STEP_NS, step)
                 else:
-                    self.writer._add_json(key, "flysend.Report", {"type": "object"}, report, step * STEP_NS, step)
+                    self.writer.log_report(key, report, step * STEP_NS, step)
             else:
                 self.writer.log_frame(key, frame, step * STEP_NS, step)
         self.writer.end_step(step)
