@@ -92,7 +92,10 @@ def run_once(sc, team, trial: int, framework: str, budget: int, rate_hz: float |
 
     if max_steps is not None:
         sc = replace(sc, sim=replace(sc.sim, max_steps=max_steps))
-    spec = RunSpec(sc, framework, budget, team, trial, f"load{trial}{'r' if rate_hz else 'l'}")
+    # One run id for the whole soak, as a deployed system keeps its keys: Zenoh keeps state for
+    # every distinct key a session ever declared (measured: ~17 MB per fresh run id at 64x64 with
+    # 8 seekers, ~1 MB per run with a fixed one), which a fresh id per run would show as a leak.
+    spec = RunSpec(sc, framework, budget, team, trial, "load")
     p = sc.params
     frame = scenario_cell_frame(sc)
     world = World(sc.occ, p.phi_obs)
