@@ -41,6 +41,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from protocol import keys
+from protocol.ids import agent_sysid
 from protocol.certs import CLOCK, ROUTER, SUPPORTER, cert_paths, seeker_name
 from protocol.errors import ConfigError
 from protocol.ids import SUPPORTER_AGENT
@@ -82,7 +83,10 @@ def agent_grants(run_id: str, seekers: int | Iterable[int]) -> dict[str, dict[st
         CLOCK: {"put": [keys.tick_key(run_id)], "subscribe": [keys.all_keys(run_id)]},
         SUPPORTER: {
             "put": [keys.cells_key(run_id, k) for k in ids]
-            + [keys.done_key(run_id, SUPPORTER_AGENT), keys.report_key(run_id, SUPPORTER_AGENT)],
+            + [keys.done_key(run_id, SUPPORTER_AGENT), keys.report_key(run_id, SUPPORTER_AGENT)]
+            # copies of its vehicle link's frames, for the recorder
+            + [keys.vehicle_tx_key(run_id, agent_sysid(SUPPORTER_AGENT)),
+               keys.vehicle_rx_key(run_id, agent_sysid(SUPPORTER_AGENT))],
             "subscribe": [keys.all_requests(run_id), keys.all_acks(run_id), keys.all_done(run_id),
                           keys.tick_key(run_id)],
         },
@@ -90,7 +94,8 @@ def agent_grants(run_id: str, seekers: int | Iterable[int]) -> dict[str, dict[st
     for k in ids:
         grants[seeker_name(k)] = {
             "put": [keys.request_key(run_id, k), keys.ack_key(run_id, k), keys.done_key(run_id, k),
-                    keys.report_key(run_id, k)],
+                    keys.report_key(run_id, k), keys.vehicle_tx_key(run_id, agent_sysid(k)),
+                    keys.vehicle_rx_key(run_id, agent_sysid(k))],
             "subscribe": [keys.cells_key(run_id, k), keys.done_key(run_id, SUPPORTER_AGENT), keys.tick_key(run_id)],
         }
     return grants

@@ -46,7 +46,21 @@ def _signing(args: argparse.Namespace):
     return signing_config(getattr(args, "signing_key_file", None))
 
 
-def _link(args: argparse.Namespace, spec, agent: int):
+def _vehicle_tap(bus, run: str, agent: int):
+    """Copies of every vehicle-link frame onto the bus (``vehicle/<sysid>/tx|rx``), for the recorder."""
+    from protocol import keys
+    from protocol.ids import agent_sysid
+
+    sysid = agent_sysid(agent)
+    tx, rx = keys.vehicle_tx_key(run, sysid), keys.vehicle_rx_key(run, sysid)
+
+    def tap(direction: str, frame: bytes) -> None:
+        bus.publish(tx if direction == "out" else rx, frame)
+
+    return tap
+
+
+def _link(args: argparse.Namespace, spec, agent: int, tap=None):
     """The vehicle link of ``agent`` (0 = the UAV, k = UGV k); MAVLink 2 signed when a key is configured."""
     import os
     import time
@@ -71,10 +85,10 @@ def _link(args: argparse.Namespace, spec, agent: int):
         start = spec.team.supporter if agent == 0 else spec.team.seekers[agent - 1][0]
         vehicle = SimVehicle("uav" if agent == 0 else "ugv", agent_sysid(agent), world, start,
                              p.n_h if agent == 0 else p.n_s, frame, phi_max=p.phi_max)
-        return InProcessVehicleLink(vehicle, timeout_s=args.timeout_s, **signing)
+        return InProcessVehicleLink(vehicle, timeout_s=args.timeout_s, tap=tap, **signing)
     try:
         return MavlinkVehicleLink(args.vehicle, sysid=agent_sysid(agent), cell_frame=frame,
-                                  timeout_s=args.timeout_s, **signing)
+                                  timeout_s=args.timeout_s, tap=tap, **signing)
     except ValueError as exc:
         raise UserError(f"--vehicle: {exc}") from None
 
@@ -119,7 +133,7 @@ def _run_agent(args: argparse.Namespace, agent: int) -> int:
         raise UserError(f"--seeker: the team has {len(spec.team.seekers)} seekers, not {agent}")
     if agent == 0 and spec.policy == "none":
         raise UserError("the UI framework communicates nothing: it runs no supporter")
-    with _bus(args) as bus, _link(args, spec, agent) as link:
+    with _bus(args) as bus, _link(args, spec, agent, _vehicle_tap(bus, spec.run_id, agent)) as link:
         try:
             link.connect(args.timeout_s)
         except VehicleLinkError as exc:

@@ -108,9 +108,12 @@ def _expected_put(name, key, run, seekers):
     if name == "clock":
         return kind == "tick"
     if name == "supporter":
-        return (kind == "cells" and 1 <= ident <= seekers) or (kind in ("done", "report") and ident == 0)
+        return ((kind == "cells" and 1 <= ident <= seekers) or (kind in ("done", "report") and ident == 0)
+                or (kind in ("tx", "rx") and ident == 1))  # copies of its own vehicle link (sysid 1)
     if name.startswith("seeker") and int(name[6:]) <= seekers:
-        return kind in ("request", "ack", "done", "report") and ident == int(name[6:])
+        k = int(name[6:])
+        return ((kind in ("request", "ack", "done", "report") and ident == k)
+                or (kind in ("tx", "rx") and ident == 1 + k))  # its UGV is sysid 1 + k
     return False
 
 
@@ -145,7 +148,8 @@ def test_rules_grant_exactly_the_services_pattern(seekers, run):
 def test_rules_hand_checked_for_one_seeker():
     g = agent_grants("r", 1)
     assert g["seeker1"] == {
-        "put": ["flysend/r/seeker/1/request", "flysend/r/seeker/1/ack", "flysend/r/clock/done/1", "flysend/r/report/1"],
+        "put": ["flysend/r/seeker/1/request", "flysend/r/seeker/1/ack", "flysend/r/clock/done/1", "flysend/r/report/1",
+                "flysend/r/vehicle/2/tx", "flysend/r/vehicle/2/rx"],
         "subscribe": ["flysend/r/seeker/1/cells", "flysend/r/clock/done/0", "flysend/r/clock/tick"]}
     assert g["supporter"]["subscribe"] == ["flysend/r/seeker/*/request", "flysend/r/seeker/*/ack",
                                            "flysend/r/clock/done/*", "flysend/r/clock/tick"]
