@@ -49,3 +49,9 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     lr = load_run(tmp_path / "launch")
     assert [s.trajectory for s in lr.seekers] == [s.trajectory for s in ref.seekers]
     assert lr.supporter_trajectory == ref.supporter_trajectory or framework == "ui"
+    # the wire log holds the vehicle links' traffic too (both directions of every vehicle)
+    from protocol.wirelog_read import read_log
+
+    topics = {r.topic for r in read_log(tmp_path / "launch" / "wire.mcap").records}
+    n_vehicles = len(team.seekers) + (framework != "ui")
+    assert len({t for t in topics if "/vehicle/" in t}) == 2 * n_vehicles
