@@ -206,6 +206,8 @@ def test_a_killed_recorder_fails_the_run_and_its_wire_log_keeps_every_complete_s
         got: dict[tuple, int] = {}
         for r in by_step[step]:
             kind, ident = keys.parse_key(r.topic)
+            if kind in ("tx", "rx"):
+                continue  # vehicle-link copies: the lockstep tick to a vehicle is not the clock's
             dec = decoders.setdefault(r.topic, Decoder(flysend, cell_codec=spec.cell_codec(),
                                                        map_size=spec.map_size))
             for v in dec.feed(r.data):
