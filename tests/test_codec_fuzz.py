@@ -58,9 +58,10 @@ class Harness:
         assert self.dec.pending == 0
 
 
-def mutate(draw, frame: bytes) -> bytes:
+def mutate(draw, frame: bytes, at_least: int = 0) -> bytes:
+    """Up to four bit flips, byte sets, truncations, insertions and deletions (at least ``at_least``)."""
     f = bytearray(frame)
-    for _ in range(draw(st.integers(0, 4))):
+    for _ in range(draw(st.integers(at_least, 4))):
         op = draw(st.sampled_from(["flip", "set", "truncate", "insert", "delete"]))
         if not f:
             break

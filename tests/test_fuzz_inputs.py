@@ -126,23 +126,10 @@ def pack(msg, src, key: bytes | None = None, ts_s: float = NOW) -> bytes:
 
 
 def mutate(draw, frame: bytes) -> bytes:
-    f = bytearray(frame)
-    for _ in range(draw(st.integers(1, 4))):
-        if not f:
-            break
-        op = draw(st.sampled_from(["flip", "set", "truncate", "insert", "delete"]))
-        pos = draw(st.integers(0, len(f) - 1))
-        if op == "flip":
-            f[pos] ^= 1 << draw(st.integers(0, 7))
-        elif op == "set":
-            f[pos] = draw(st.integers(0, 255))
-        elif op == "truncate":
-            del f[pos:]
-        elif op == "insert":
-            f[pos:pos] = draw(st.binary(min_size=1, max_size=8))
-        else:
-            del f[pos]
-    return bytes(f)
+    """tests/test_codec_fuzz.py's mutations, at least one of them."""
+    from test_codec_fuzz import mutate as codec_mutate
+
+    return codec_mutate(draw, frame, at_least=1)
 
 
 @st.composite
