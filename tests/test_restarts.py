@@ -34,6 +34,7 @@ from protocol.wirelog_read import read_log, recover
 from services import checkpoint
 from services.launch_plan import ProcessSpec
 from services.supervisor import Supervisor
+from test_agents import WorldLink
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "configs/terrain32.yaml"
@@ -343,41 +344,18 @@ class Crash(Exception):
     """Stands for SIGKILL inside a service thread."""
 
 
-class StepLink:
+class StepLink(WorldLink):
     """An in-process vehicle with the SITL's lockstep contract: a repeated observe(k) answers again
     without moving (the test_agents WorldLink would move again)."""
 
     def __init__(self, world, agent: int, start, n: int, kind: str) -> None:
-        self.world, self.agent, self.pos, self.n, self.kind = world, agent, start, n, kind
-        self.pending = None
-        self.path: list = []
+        super().__init__(world, agent, start, n, kind)
         self.last = None
 
-    def connect(self, timeout_s: float = 10.0) -> None:
-        pass
-
     def observe(self, step: int):
-        from protocol.vehicle_link import VehicleObservation
-
-        if self.last is not None and self.last.step == step:
-            return self.last
-        if self.kind == "ugv" and self.pending is not None:
-            self.pos, self.pending = self.pending, None
-        elif self.kind == "uav" and self.path:
-            self.pos, _ = self.world.air_move(self.pos, self.path.pop(0))
-        self.last = VehicleObservation(step, self.pos, self.world.sense(self.agent, step, self.pos, self.n))
+        if self.last is None or self.last.step != step:
+            self.last = super().observe(step)
         return self.last
-
-    def move(self, cell) -> bool:
-        new, ok = self.world.ground_move(self.pos, cell)
-        self.pending = cell if ok else None
-        return ok
-
-    def set_path(self, cells) -> None:
-        self.path = list(cells)
-
-    def close(self) -> None:
-        pass
 
 
 def _arm(svc, where: str, step: int) -> None:
