@@ -342,25 +342,35 @@ def _verdict(holds: bool | None) -> str:
     return {True: "Shown", False: "Not shown", None: "Not testable"}[holds]
 
 
+def _milp_ratios(stats, base_of, field: str):
+    """Every (map, index, B): MILP's mean ``field`` over its baseline's (``base_of(st, index)``).
+
+    Returns (instances, [(map, index, B) with ratio >= 1], (worst ratio, map, index, B) or None).
+    """
+    inst, worse, worst = 0, [], None
+    for m, st in stats.items():
+        for i in (0, 1):
+            base = base_of(st, i)
+            if not base:
+                continue
+            ref = getattr(base, field)[0]
+            for b in _budgets(st, f"milp{i}"):
+                q = getattr(st[(f"milp{i}", b)], field)[0] / ref if ref > 0 else math.inf
+                inst += 1
+                if worst is None or q > worst[0]:
+                    worst = (q, m, i, b)
+                if q >= 1:
+                    worse.append((m, i, b))
+    return inst, worse, worst
+
+
 def observations(per_map: Mapping[str, Sequence[Mapping]]) -> list[Observation]:
     """The paper's summary list, each decided from the trial rows of every map."""
     stats = {m: group_stats(rows) for m, rows in per_map.items()}
     obs = []
 
     # 1. less data than FI, every (map, index, B)
-    inst, worse, worst = 0, [], None
-    for m, st in stats.items():
-        for i in (0, 1):
-            fi = _get(st, f"fi{i}")
-            if not fi:
-                continue
-            for b in _budgets(st, f"milp{i}"):
-                q = st[(f"milp{i}", b)].data[0] / fi.data[0] if fi.data[0] > 0 else math.inf
-                inst += 1
-                if worst is None or q > worst[0]:
-                    worst = (q, m, i, b)
-                if q >= 1:
-                    worse.append((m, i, b))
+    inst, worse, worst = _milp_ratios(stats, lambda st, i: _get(st, f"fi{i}"), "data")
     if not inst:
         obs.append(Observation("less data than FI", None, "Less data than FI: not testable (no FI and MILP runs of "
                                                           "the same index)."))
@@ -374,19 +384,7 @@ def observations(per_map: Mapping[str, Sequence[Mapping]]) -> list[Observation]:
         obs.append(Observation("less data than FI", holds, s))
 
     # 2. lower cost than UI, every (map, index, B)
-    inst, worse, worst = 0, [], None
-    for m, st in stats.items():
-        ui = _get(st, "ui")
-        if not ui:
-            continue
-        for i in (0, 1):
-            for b in _budgets(st, f"milp{i}"):
-                q = st[(f"milp{i}", b)].cost[0] / ui.cost[0] if ui.cost[0] > 0 else math.inf
-                inst += 1
-                if worst is None or q > worst[0]:
-                    worst = (q, m, i, b)
-                if q >= 1:
-                    worse.append((m, i, b))
+    inst, worse, worst = _milp_ratios(stats, lambda st, i: _get(st, "ui"), "cost")
     if not inst:
         obs.append(Observation("lower cost than UI", None, "Lower cost than UI: not testable (no UI and MILP runs)."))
     else:
