@@ -387,6 +387,21 @@ class MissionServer:
     def _busy_with_other(self, peer: tuple[int, int]) -> bool:
         return self._transfer is not None and self._transfer.peer != peer
 
+    def _begin(self, msg: Any, peer: tuple[int, int], *, allow_all: bool = False) -> tuple[int, list[Any] | None]:
+        """Start an operation: (mission type, None), or (mission type, the refusing ack).
+
+        Refused: an unsupported mission type (MISSION_TYPE_ALL only with ``allow_all``),
+        or a transfer in progress with another peer. Otherwise a transfer of this
+        same peer is superseded.
+        """
+        mtype = _mission_type_of(msg)
+        if not (allow_all and mtype == MISSION_TYPE_ALL) and mtype not in self.mission_types:
+            return mtype, [self._ack(peer, MISSION_UNSUPPORTED, mtype)]
+        if self._busy_with_other(peer):
+            return mtype, [self._ack(peer, MISSION_DENIED, mtype)]
+        self._abort_own(peer)
+        return mtype, None
+
     def _abort_own(self, peer: tuple[int, int]) -> None:
         """A new operation from the transfer's own peer supersedes the transfer."""
         if self._transfer is not None and self._transfer.peer == peer:
@@ -404,12 +419,9 @@ class MissionServer:
     # -- handlers -------------------------------------------------------------
 
     def _on_count(self, msg: Any, peer: tuple[int, int], now: float) -> list[Any]:
-        mtype = _mission_type_of(msg)
-        if mtype not in self.mission_types:
-            return [self._ack(peer, MISSION_UNSUPPORTED, mtype)]
-        if self._busy_with_other(peer):
-            return [self._ack(peer, MISSION_DENIED, mtype)]
-        self._abort_own(peer)
+        mtype, refused = self._begin(msg, peer)
+        if refused:
+            return refused
         self._last_accepted = None
         if msg.count > self.capacity:
             return [self._ack(peer, MISSION_NO_SPACE, mtype)]
@@ -465,12 +477,9 @@ class MissionServer:
         return [self._request(t)]
 
     def _on_request_list(self, msg: Any, peer: tuple[int, int], now: float) -> list[Any]:
-        mtype = _mission_type_of(msg)
-        if mtype not in self.mission_types:
-            return [self._ack(peer, MISSION_UNSUPPORTED, mtype)]
-        if self._busy_with_other(peer):
-            return [self._ack(peer, MISSION_DENIED, mtype)]
-        self._abort_own(peer)
+        mtype, refused = self._begin(msg, peer)
+        if refused:
+            return refused
         n = len(self._missions[mtype])
         if n:
             self._transfer = _ServerTransfer("download", peer, mtype, n, now + self.timeout_s)
@@ -510,12 +519,9 @@ class MissionServer:
         return []
 
     def _on_clear_all(self, msg: Any, peer: tuple[int, int], now: float) -> list[Any]:
-        mtype = _mission_type_of(msg)
-        if mtype != MISSION_TYPE_ALL and mtype not in self.mission_types:
-            return [self._ack(peer, MISSION_UNSUPPORTED, mtype)]
-        if self._busy_with_other(peer):
-            return [self._ack(peer, MISSION_DENIED, mtype)]
-        self._abort_own(peer)
+        mtype, refused = self._begin(msg, peer, allow_all=True)
+        if refused:
+            return refused
         self._last_accepted = None
         for t in (self.mission_types if mtype == MISSION_TYPE_ALL else (mtype,)):
             self._commit(t, [])

@@ -47,6 +47,14 @@ def path_cost(step_costs: np.ndarray, path: Sequence[Cell]) -> float:
     return float(sum(step_costs[y, x] for (x, y) in path[1:]))
 
 
+def _check_ends(step_costs: np.ndarray, start: Cell, goal: Cell) -> tuple[int, int]:
+    """The map's (H, W); ValueError when start or goal is off it."""
+    h, w = step_costs.shape
+    if not (0 <= start[0] < w and 0 <= start[1] < h and 0 <= goal[0] < w and 0 <= goal[1] < h):
+        raise ValueError(f"start {start} or goal {goal} outside the {w}x{h} map")
+    return h, w
+
+
 def plan_seeker(step_costs: np.ndarray, start: Cell, goal: Cell, lambda1: float) -> list[Cell] | None:
     """Optimal 4-connected seeker path, eq. (4), by A* with a Manhattan heuristic.
 
@@ -60,11 +68,9 @@ def plan_seeker(step_costs: np.ndarray, start: Cell, goal: Cell, lambda1: float)
     arithmetic, hence the same path, tie-breaks included. Without the
     extension it warns once and runs the reference.
     """
-    h, w = step_costs.shape
+    h, w = _check_ends(step_costs, start, goal)
     sx, sy = start
     gx, gy = goal
-    if not (0 <= sx < w and 0 <= sy < h and 0 <= gx < w and 0 <= gy < h):
-        raise ValueError(f"start {start} or goal {goal} outside the {w}x{h} map")
     if start == goal:
         return [start]
     if _astar is None or step_costs.dtype.kind not in "biuf":
@@ -96,11 +102,9 @@ def plan_seeker_reference(step_costs: np.ndarray, start: Cell, goal: Cell, lambd
     and A* returns a path of minimum eq. (3) cost. Returns the cell list from
     ``start`` to ``goal`` inclusive, or None when the goal cannot be reached.
     """
-    h, w = step_costs.shape
+    h, w = _check_ends(step_costs, start, goal)
     sx, sy = start
     gx, gy = goal
-    if not (0 <= sx < w and 0 <= sy < h and 0 <= gx < w and 0 <= gy < h):
-        raise ValueError(f"start {start} or goal {goal} outside the {w}x{h} map")
     if start == goal:
         return [start]
     costs = step_costs.ravel().tolist()
