@@ -91,11 +91,9 @@ def draw_loss(rows: list[dict], path: Path, frameworks, labels, title: str) -> P
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from services.figures import save_figure
+
+    return save_figure(fig, path)
 
 
 def register(sub) -> None:

@@ -67,9 +67,14 @@ def draw_frames(rows: Sequence[tuple[str, object]], out_path: str | Path, *, phi
                 ax.set_ylabel(f"{label}\n{res.cells_sent} cells sent", fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
+    return save_figure(fig, out_path)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay out, write as PNG (creating the directory) and close a figure; returns its path."""
     fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    return out_path
+    return path

@@ -210,12 +210,9 @@ def draw_tradeoff(rows: Sequence[Mapping], path: str | Path, *, title: str = "")
         ax.legend(fontsize=8, loc="best")
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from services.figures import save_figure
+
+    return save_figure(fig, path)
 
 
 # --- tables (Tables 1-2) -------------------------------------------------------
