@@ -35,6 +35,7 @@ from services import checkpoint
 from services.launch_plan import ProcessSpec
 from services.supervisor import Supervisor
 from test_agents import WorldLink
+from test_supervisor import live_with_token
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "configs/terrain32.yaml"
@@ -47,24 +48,6 @@ def _ppid(pid: int) -> int | None:
         return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
     except (OSError, ValueError, IndexError):
         return None
-
-
-def live_with_token(token: str) -> list[int]:
-    """Pids of live (not zombie) processes whose environment holds ``token``."""
-    needle = f"FLYSEND_TEST_TOKEN={token}".encode()
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            if needle not in Path(f"/proc/{d}/environ").read_bytes():
-                continue
-            state = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if state != "Z":
-            out.append(int(d))
-    return out
 
 
 # How each launched process is recognised in /proc (its argv, see services/launch_plan.py).
