@@ -4,11 +4,11 @@ from setuptools import Extension, setup
 setup(
     ext_modules=[
         Extension(
-            "services._astar",
-            ["services/_astar.c"],
+            "services.core._astar",
+            ["services/core/_astar.c"],
             # A fused multiply-add would round f differently from the Python oracle.
             extra_compile_args=["-ffp-contract=off"],
-            # No compiler: install anyway; services.planning falls back to Python with a warning.
+            # No compiler: install anyway; services.core.planning falls back to Python with a warning.
             optional=True,
         )
     ]

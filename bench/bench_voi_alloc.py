@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from services.allocation import allocate_bandwidth
-from services.voi import (
+from services.core.voi import (
     explored_waypoints,
     informative_mask,
     region_of_interest,

@@ -172,7 +172,7 @@ class ClockEndpoint:
 class AgentClock:
     """An agent's side of the lockstep clock: report steps and the final report.
 
-    Ticks arrive in the agent's own inbox (see ``services.agents``).
+    Ticks arrive in the agent's own inbox (see ``services.processes.agents``).
     """
 
     def __init__(self, bus: Bus, run: str, agent: int, codec: Codec, decoder: Decoder) -> None:

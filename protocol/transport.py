@@ -1,6 +1,6 @@
 """The in-process transport: every agent's endpoint on one deterministic MemoryBus.
 
-It gives the simulator (``services.simulator``) the same frames on the same
+It gives the simulator (``services.core.simulator``) the same frames on the same
 keys as the multi-process run, and records them: a subscription to
 ``flysend/<run>/**`` sees every frame, which :meth:`BusTransport.recorded`
 hands out step by step for the wire log.
@@ -31,7 +31,7 @@ class BusTransport:
         self.seekers = {sid: SeekerEndpoint(self.radios[i], run, sid, cell_codec, map_size, **kw)
                         for i, sid in enumerate(seekers, 1)}
 
-    # -- services.simulator.Transport ------------------------------------
+    # -- services.core.simulator.Transport ------------------------------------
     def send_request(self, req: PathRequest) -> None:
         self.seekers[req.seeker].send_request(req)
 

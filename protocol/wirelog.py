@@ -76,7 +76,7 @@ def stringify_metadata(metadata: Mapping[str, object]) -> dict[str, str]:
 
 
 REPORT_SCHEMA_NAME = "flysend.Report"
-REPORT_SCHEMA = {"type": "object", "description": "An agent's final report of a run (services.agents)."}
+REPORT_SCHEMA = {"type": "object", "description": "An agent's final report of a run (services.processes.agents)."}
 
 
 class WireLogWriter:

@@ -6,21 +6,20 @@ station, on one or more ``udpin:``/``udpout:`` links; the flysend dialect adds
 the lockstep tick (FLYSEND_STEP) and the sensor output (FLYSEND_SENSOR_PATCH).
 It prints one line when it is ready (``uav sysid 1 ready on udpin:127.0.0.1:PORT``)
 and stops cleanly on SIGINT / SIGTERM.
+
+The command line (``flysend sitl``) is ``services.commands.cmd_sitl``; this module
+never imports ``services``.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import select
 import signal
-import sys
 import time
-from collections.abc import Sequence
 
 from protocol.errors import UserError
 from protocol.geo import CellFrame
-from protocol.ids import agent_sysid
-from protocol.udp import UdpEndpoint, parse_udp_url
+from protocol.udp import UdpEndpoint
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 """Home (lat, lon, alt AMSL) of the local NED origin: the PX4 SITL default, Zurich."""
@@ -47,84 +46,7 @@ def scenario_cell_frame(sc, home: tuple[float, float, float] = DEFAULT_HOME) -> 
                      home_lat_deg=home[0], home_lon_deg=home[1], home_alt_m=home[2])
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
-
-
-def register(sub) -> None:
-    from services.cmd_run import add_scenario_args
-
-    p = sub.add_parser("sitl", help="a simulated UAV or UGV speaking MAVLink 2 over UDP")
-    p.add_argument("kind", choices=("uav", "ugv"), help="uav (the supporter's) or ugv (a seeker's)")
-    add_scenario_args(p, framework=False)
-    p.add_argument("--seeker", type=int, help="ugv: the seeker K whose UGV this is (1..r)")
-    p.add_argument("--link", action="append", required=True, metavar="URL",
-                   help="udpin:127.0.0.1:PORT or udpout:127.0.0.1:PORT (repeatable; port 0 = any free port)")
-    p.add_argument("--gcs", action="append", default=[], metavar="URL",
-                   help="an extra link for a ground station, e.g. udpout:127.0.0.1:14550")
-    p.add_argument("--speedup", type=_positive, default=1.0, help="free-running: time factor (default 1)")
-    p.add_argument("--rate", type=_positive, default=1.0, help="free-running: steps per second at speedup 1")
-    p.add_argument("--lockstep", action="store_true", help="move only on FLYSEND_STEP ticks from the companion")
-    p.add_argument("--home", default=None, metavar="LAT,LON[,ALT]",
-                   help=f"position of the local origin (default {DEFAULT_HOME[0]},{DEFAULT_HOME[1]},{DEFAULT_HOME[2]:g})")
-    p.add_argument("--altitude", type=_positive, default=10.0, help="UAV flight altitude above home, m")
-    p.add_argument("--allow-any-interface", action="store_true", help="allow non-loopback link addresses")
-    p.add_argument("--signing-key-file", metavar="FILE",
-                   help="MAVLink 2 signing key file (64 hex digits; or set FLYSEND_SIGNING_KEY): sign every frame, "
-                        "drop unsigned, wrongly signed and replayed ones")
-    p.set_defaults(func=cmd_sitl)
-
-
-def build_vehicle(args: argparse.Namespace):
-    """The :class:`SimVehicle` the arguments describe (scenario, team, kind, seeker)."""
-    from services.cmd_run import resolve_scenario
-    from sim_vehicles.vehicle import SimVehicle
-    from sim_vehicles.world import World
-
-    sc, team, _ = resolve_scenario(args)
-    if args.kind == "uav":
-        if args.seeker is not None:
-            raise UserError("--seeker: only for a ugv (the uav is the supporter's)")
-        agent, start, n = 0, team.supporter, sc.params.n_h
-    else:
-        r = len(team.seekers)
-        if args.seeker is None:
-            raise UserError(f"--seeker: required for a ugv (1..{r})")
-        if not 1 <= args.seeker <= r:
-            raise UserError(f"--seeker: {args.seeker} is not a seeker of this team (1..{r})")
-        agent, start, n = args.seeker, team.seekers[args.seeker - 1][0], sc.params.n_s
-    home = DEFAULT_HOME if args.home is None else parse_home(args.home)
-    try:
-        frame = scenario_cell_frame(sc, home)
-    except ValueError as exc:
-        raise UserError(f"--home: {exc}") from None
-    world = World(sc.occ, phi_obs=sc.params.phi_obs)
-    return SimVehicle(args.kind, agent_sysid(agent), world, tuple(start), n, frame, agent=agent,
-                      lockstep=args.lockstep, rate_hz=args.rate, speedup=args.speedup,
-                      altitude_m=args.altitude, phi_max=sc.params.phi_max)
-
-
-def cmd_sitl(args: argparse.Namespace) -> int:
-    urls = list(args.link) + list(args.gcs)
-    specs = [parse_udp_url(u, allow_any_interface=args.allow_any_interface) for u in urls]
-    vehicle = build_vehicle(args)
-    endpoints: list[UdpEndpoint] = []
-    try:
-        for s in specs:
-            endpoints.append(UdpEndpoint(s, allow_any_interface=args.allow_any_interface))
-        return _serve(vehicle, _framer(vehicle, args), endpoints, args.kind, _checkpoint(vehicle, args))
-    finally:
-        for e in endpoints:
-            e.close()
-
-
-def _framer(vehicle, args: argparse.Namespace):
+def make_framer(vehicle, signing_key_file: str | None = None):
     """The vehicle's framer, signing with the configured key (timestamps from the monotonic ``now``)."""
     import os
 
@@ -132,13 +54,13 @@ def _framer(vehicle, args: argparse.Namespace):
     from protocol.signing import load_signing_key
     from sim_vehicles.vehicle import VehicleFramer
 
-    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
+    key = load_signing_key(os.environ, signing_key_file)
     if key is None:
         return VehicleFramer(vehicle)
     return VehicleFramer(vehicle, signing_key=key, signing_offset_s=signing_offset(time.time(), time.monotonic()))
 
 
-def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _Persist | None = None) -> int:
+def serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _Persist | None = None) -> int:
     stop = []
 
     def on_signal(signum, frame) -> None:
@@ -182,7 +104,7 @@ def _serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _P
     return 0
 
 
-# -- checkpoints (services/checkpoint.py): a killed vehicle restarts where it was ------------
+# -- checkpoints (protocol/checkpoint.py): a killed vehicle restarts where it was ------------
 
 def vehicle_state(v) -> dict:
     """Everything of a :class:`SimVehicle` that a restart must keep (position, arming, mission and
@@ -215,7 +137,7 @@ class _Persist:
     loaded, and a STATUSTEXT saying so sent once a peer has been heard."""
 
     def __init__(self, vehicle, checkpoint) -> None:
-        from services.checkpoint import VEHICLE_RESUMED_TEXT
+        from protocol.checkpoint import VEHICLE_RESUMED_TEXT
 
         self.vehicle, self.checkpoint = vehicle, checkpoint
         self.announce: list = []
@@ -238,27 +160,9 @@ class _Persist:
         return out
 
 
-def _checkpoint(vehicle, args: argparse.Namespace) -> _Persist | None:
-    from services.checkpoint import Checkpoint
+def vehicle_checkpoint(vehicle, name: str) -> _Persist | None:
+    """The vehicle's checkpoint ``name`` (uav, ugvK) in the run's state directory, if it has one."""
+    from protocol.checkpoint import Checkpoint
 
-    ck = Checkpoint.from_env("uav" if args.kind == "uav" else f"ugv{args.seeker}")
+    ck = Checkpoint.from_env(name)
     return None if ck is None else _Persist(vehicle, ck)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``flysend sitl ...`` without the rest of the CLI (``python -m sim_vehicles.sitl uav ...``)."""
-    from services.cli import OneLineParser
-
-    parser = OneLineParser(prog="flysend")
-    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
-    register(sub)
-    args = parser.parse_args(["sitl", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"flysend: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

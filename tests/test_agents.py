@@ -8,10 +8,10 @@ import pytest
 from protocol.bus import MemoryBus
 from protocol.vehicle_link import VehicleLink, VehicleObservation
 from protocol.zenoh_config import ZenohEndpoint, free_tcp_port
-from services.agents import ClockService, RunSpec, SeekerService, SupporterService
-from services.cmd_run import make_transport
-from services.config import load_config, trial_team
-from services.simulator import run_simulation
+from services.processes.agents import ClockService, RunSpec, SeekerService, SupporterService
+from services.runtime.runs import make_transport
+from services.runtime.config import load_config, trial_team
+from services.core.simulator import run_simulation
 from sim_vehicles.world import World
 
 

@@ -7,14 +7,15 @@ import time
 
 import pytest
 
-from services import bench
+from services.commands import cmd_bench
+from services.experiments import bench
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
     p = argparse.ArgumentParser()
-    bench.register(p.add_subparsers())
+    cmd_bench.register(p.add_subparsers())
     args = p.parse_args(["bench", "--quick", "--out", str(out)])
     assert args.func(args) == 0
     return out, json.loads((out / "bench.json").read_text()), (out / "bench.md").read_text()
@@ -65,20 +66,20 @@ def test_quick_bench_markdown(quick):
 
 
 def test_instrumentation_restores_and_changes_nothing():
-    import services.seeker
-    import services.supporter
-    from services.cmd_run import run_one
-    from services.config import load_config, trial_team
+    import services.core.seeker
+    import services.core.supporter
+    from services.runtime.runs import run_one
+    from services.runtime.config import load_config, trial_team
 
-    before = (services.seeker.plan_seeker, services.supporter.allocate_bandwidth, services.supporter.Supporter.step)
+    before = (services.core.seeker.plan_seeker, services.core.supporter.allocate_bandwidth, services.core.supporter.Supporter.step)
     sc = load_config(bench.ROOT / "configs" / "terrain32.yaml")
     team = trial_team(sc, 1)
     plain = run_one(sc, "milp1", 9, team, 1, None, wire_log=False).to_json()
     timer = bench.PartTimer()
     with bench.instrumented(timer):
         timed = run_one(sc, "milp1", 9, team, 1, None, wire_log=False).to_json()
-    assert (services.seeker.plan_seeker, services.supporter.allocate_bandwidth,
-            services.supporter.Supporter.step) == before
+    assert (services.core.seeker.plan_seeker, services.core.supporter.allocate_bandwidth,
+            services.core.supporter.Supporter.step) == before
     plain.pop("wall_s"), timed.pop("wall_s")
     assert plain == timed
     assert len(timer.per_step("supporter_step")) == timed["steps"]

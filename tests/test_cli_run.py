@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from services.cli import main
+from services.commands.cli import main
 from sim_vehicles.mapio import GridMap, save_map
 
 PAPER = "configs/terrain32.yaml"

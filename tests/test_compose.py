@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from protocol.signing import ENV_VAR
-from services import launch_plan as lp
+from services.processes import launch_plan as lp
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
@@ -55,7 +55,7 @@ def test_file_is_what_the_generator_prints():
     finally:
         os.chdir(cwd)
     assert COMPOSE_FILE.read_text() == text, (
-        "docker-compose.yml is stale: run `python -m services.launch_plan --compose > docker-compose.yml`")
+        "docker-compose.yml is stale: run `python -m services.processes.launch_plan --compose > docker-compose.yml`")
 
 
 def test_every_agent_runs_exactly_its_planned_process(doc, specs):

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services import launch_plan as lp
+from services.processes import launch_plan as lp
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_compose import compose_binary  # noqa: E402

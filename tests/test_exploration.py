@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.exploration import (
+from services.core.exploration import (
     ExplorationState,
     default_cycle,
     exploration_path,
@@ -16,7 +16,7 @@ from services.exploration import (
     select_waypoints,
     utility,
 )
-from services.planning import plan_supporter
+from services.core.planning import plan_supporter
 
 
 def cheb(a, b):

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from services.cmd_run import run_one
-from services.config import load_config, trial_team
+from services.runtime.runs import run_one
+from services.runtime.config import load_config, trial_team
 
 FIELDS = ("seekers", "total_cost", "cells_sent", "bits_sent", "wire_bytes", "steps", "all_reached",
           "max_bits_per_period", "budget_refused")

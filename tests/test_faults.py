@@ -12,9 +12,9 @@ from hypothesis import given, settings, strategies as st
 from protocol.bus import MemoryBus
 from protocol.errors import ConfigError
 from protocol.faults import FaultyBus, LinkModel, LinkPlan, link_plan_from_mapping, parse_outage
-from services.cmd_run import make_transport
-from services.config import load_config, trial_team
-from services.simulator import run_simulation
+from services.runtime.runs import make_transport
+from services.runtime.config import load_config, trial_team
+from services.core.simulator import run_simulation
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_agents import run_services, same  # noqa: E402
@@ -113,7 +113,7 @@ def test_services_equal_the_simulator_under_faults(model):
     maze = load_config("configs/maze30.yaml")
     team = trial_team(maze, 2)
     sc = replace(maze, links=LinkPlan(model, seed=7))
-    from services.agents import RunSpec
+    from services.processes.agents import RunSpec
 
     ref = run_simulation(sc, "milp1", 9, team=team, transport=make_transport(sc, "milp1", 9, team))
     shared = MemoryBus()

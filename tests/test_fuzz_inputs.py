@@ -369,7 +369,7 @@ class HostileBus(MemoryBus):
 
 def run_services(spec, bus, signing: bool):
     """tests/test_agents.py's harness: the services in threads, stub vehicle links."""
-    from services.agents import ClockService, SeekerService, SupporterService
+    from services.processes.agents import ClockService, SeekerService, SupporterService
     from sim_vehicles.world import World
 
     from test_agents import WorldLink, drive
@@ -397,7 +397,7 @@ def same(a, b):
 
 @pytest.fixture(scope="module")
 def maze():
-    from services.config import load_config
+    from services.runtime.config import load_config
 
     return load_config(ROOT / "configs" / "maze30.yaml")
 
@@ -405,7 +405,7 @@ def maze():
 @pytest.fixture(scope="module")
 def clean_runs(maze):
     """The reference: each framework's run on a clean, unsigned bus (signing changes no result)."""
-    from services.agents import RunSpec
+    from services.processes.agents import RunSpec
 
     cache = {}
 
@@ -420,7 +420,7 @@ def clean_runs(maze):
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("framework,signing", [("milp1", False), ("milp1", True), ("fi0", True)])
 def test_garbage_on_every_key_changes_no_run(maze, clean_runs, framework, signing, run_id):
-    from services.agents import RunSpec
+    from services.processes.agents import RunSpec
 
     spec = RunSpec(maze, framework, 9, maze.team, None, run_id)
     bus = HostileBus(spec, seed=len(framework) + signing, signing=signing)
@@ -431,7 +431,7 @@ def test_garbage_on_every_key_changes_no_run(maze, clean_runs, framework, signin
 
 @pytest.mark.timeout(60)
 def test_garbage_on_the_report_keys_changes_no_run(maze, clean_runs, run_id):
-    from services.agents import RunSpec
+    from services.processes.agents import RunSpec
 
     spec = RunSpec(maze, "milp1", 9, maze.team, None, run_id)
     bus = HostileBus(spec, seed=7, signing=False, with_reports=True)
@@ -448,7 +448,7 @@ def test_a_sitl_fuzzed_over_udp_survives_and_counts(signed):
     env["PYTHONPATH"] = str(ROOT)
     if signed:
         env["FLYSEND_SIGNING_KEY"] = KEY.hex()
-    proc = subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", "uav", "--config", str(config),
+    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sitl", "uav", "--config", str(config),
                              "--link", "udpin:127.0.0.1:0", "--lockstep"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:

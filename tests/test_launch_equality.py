@@ -10,9 +10,10 @@ import json
 
 import pytest
 
-from services.cli import build_parser
-from services.cmd_run import resolve_scenario, run_one
-from services.launch_plan import cmd_launch
+from services.commands.cli import build_parser
+from services.commands.scenario_args import resolve_scenario
+from services.runtime.runs import run_one
+from services.commands.cmd_launch import cmd_launch
 
 CASES = [
     # the paper's Figure 8 team on terrain32
@@ -44,7 +45,7 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     for key in COMPARED:
         assert got.get(key) == want.get(key), key
     # trajectories too, cell for cell (arrays.npz)
-    from services.results import load_run
+    from services.runtime.results import load_run
 
     lr = load_run(tmp_path / "launch")
     assert [s.trajectory for s in lr.seekers] == [s.trajectory for s in ref.seekers]

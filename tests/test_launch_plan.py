@@ -17,10 +17,11 @@ from hypothesis import strategies as st
 from protocol.errors import UserError
 from protocol.signing import ENV_VAR
 from protocol.zenoh_config import add_zenoh_args, endpoint_from_args
-from services import launch_plan as lp
-from services.cmd_run import add_scenario_args
-from services.config import FRAMEWORKS
-from services.launch_plan import ProcessSpec, child_env, local_endpoints, plan
+from services.commands import cmd_launch
+from services.processes import launch_plan as lp
+from services.commands.scenario_args import add_scenario_args
+from services.core.scenario import FRAMEWORKS
+from services.processes.launch_plan import ProcessSpec, child_env, local_endpoints, plan
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "configs" / "terrain32.yaml")
@@ -223,11 +224,11 @@ def test_signing_key_passed_through_never_written(monkeypatch):
 
 
 def parser():
-    from services.cli import OneLineParser
+    from services.commands.cli import OneLineParser
 
     p = OneLineParser(prog="flysend")
     sub = p.add_subparsers(dest="command", parser_class=OneLineParser)
-    lp.register(sub)
+    cmd_launch.register(sub)
     return p
 
 
@@ -266,9 +267,9 @@ def test_cmd_launch_runs_the_plan_and_prints_the_table(monkeypatch, tmp_path, ca
                                     "signal.pause()"], {}, lp.READY),
                 ProcessSpec("clock", [sys.executable, "-c", script, str(out)], {})]
 
-    monkeypatch.setattr(lp, "plan", fake_plan)
+    monkeypatch.setattr(cmd_launch, "plan", fake_plan)
     a = parser().parse_args(["launch", "--framework", "milp1", "--out", str(out)])
-    assert lp.cmd_launch(a) == rc
+    assert cmd_launch.cmd_launch(a) == rc
     text = capsys.readouterr().out
     assert "[uav] uav ready" in text and "[clock] clock ready" in text
     assert "| MILP₁" in text and "15.5" in text and f"result: {out / 'result.json'}" in text
@@ -279,18 +280,19 @@ def test_cmd_launch_runs_the_plan_and_prints_the_table(monkeypatch, tmp_path, ca
 def test_cmd_launch_rejects_bad_run_id(tmp_path):
     a = parser().parse_args(["launch", "--framework", "ui", "--out", str(tmp_path), "--run-id", "a/b"])
     with pytest.raises(UserError, match="--run-id"):
-        lp.cmd_launch(a)
+        cmd_launch.cmd_launch(a)
 
 
 def test_local_argv_uses_this_interpreter():
-    assert lp._local_argv(["flysend", "service", "clock"]) == [sys.executable, "-m", "services.cli",
+    assert lp._local_argv(["flysend", "service", "clock"]) == [sys.executable, "-m", "services.commands.cli",
                                                                 "service", "clock"]
     assert lp._local_argv(["/bin/true", "x"]) == ["/bin/true", "x"]
 
 
 def test_real_launch_equals_in_process_run(tmp_path, capsys):
     """Every real process (clock, uav, ugv1, supporter, seeker1) on loopback: same result as `flysend run`."""
-    from services.cmd_run import resolve_scenario, run_one
+    from services.commands.scenario_args import resolve_scenario
+    from services.runtime.runs import run_one
 
     cfg = yaml.safe_load(Path(CONFIG).read_text())
     cfg["map"] = str(ROOT / "configs" / "maps" / "terrain32.yaml")
@@ -300,7 +302,7 @@ def test_real_launch_equals_in_process_run(tmp_path, capsys):
     out = tmp_path / "launch"
     a = parser().parse_args(["launch", "--config", str(path), "--framework", "milp1", "--budget-cells", "9",
                              "--out", str(out), "--watchdog-s", "120"])
-    rc = lp.cmd_launch(a)
+    rc = cmd_launch.cmd_launch(a)
     text = capsys.readouterr().out
     assert rc == 0, text
     assert {p.stem for p in (out / "logs").iterdir()} == {"clock", "uav", "ugv1", "supporter", "seeker1"}
@@ -317,7 +319,7 @@ def test_real_launch_equals_in_process_run(tmp_path, capsys):
 @pytest.mark.parametrize("framework", ["ui", "milp1"])
 def test_real_commands_accept_the_plan(topology, framework):
     """The plan parses with the real `flysend service` / `flysend sitl` definitions too."""
-    from services.cli import build_parser
+    from services.commands.cli import build_parser
 
     p = build_parser()
     for spec in plan(ns(framework=framework, trial=2, budget_bits=170), topology=topology):

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_sigint_to_a_real_launch_leaves_no_process(tmp_path):
     token = uuid.uuid4().hex
     env = {**os.environ, "FLYSEND_TEST_TOKEN": token, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "launch", "--config", "configs/terrain32.yaml",
+    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "launch", "--config", "configs/terrain32.yaml",
                              "--framework", "milp1", "--budget-cells", "9", "--out", str(tmp_path / "run")],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:

@@ -28,7 +28,7 @@ from protocol.dialect import flysend
 from protocol.mavlink_link import SIGNING_EPOCH_UNIX_S, MavlinkVehicleLink
 from protocol.mission import FRAME_GLOBAL_RELATIVE_ALT_INT, MissionClient, MissionItem, TransferState
 from protocol.vehicle_link import VehicleLinkError
-from services.config import load_config
+from services.runtime.config import load_config
 from sim_vehicles.sitl import scenario_cell_frame
 
 pytestmark = pytest.mark.timeout(60)
@@ -55,7 +55,7 @@ def start_sitl(*extra: str, key: bytes | None = None, kind: str = "uav") -> tupl
     env["PYTHONPATH"] = str(ROOT)
     if key is not None:
         env["FLYSEND_SIGNING_KEY"] = key.hex()
-    proc = subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", kind, "--config", str(CONFIG),
+    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sitl", kind, "--config", str(CONFIG),
                              "--link", "udpin:127.0.0.1:0", "--lockstep", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     ready, _, _ = select.select([proc.stdout], [], [], 30)
@@ -373,8 +373,8 @@ def test_the_lockstep_link_works_signed_end_to_end(sitls, scenario):
 
 def test_the_service_link_is_signed_when_a_key_is_configured(scenario, monkeypatch):
     """``flysend service``'s link (in-process vehicle here) signs with $FLYSEND_SIGNING_KEY."""
-    from services.agents import RunSpec
-    from services.cmd_service import _link
+    from services.processes.agents import RunSpec
+    from services.commands.cmd_service import _link
 
     sc, _ = scenario
     spec = RunSpec(sc, "milp1", 6, sc.team, None, "sig")

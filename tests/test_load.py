@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from services.cli import main
+from services.commands.cli import main
 
 
 def test_short_load_run(tmp_path):

@@ -18,7 +18,7 @@ from protocol.logcli import default_recovered_path, format_summary, summarize
 from protocol.messages import MapCells, StepTick
 from protocol.wirelog import WireLogWriter
 from protocol.wirelog_read import read_log
-from services.cli import main
+from services.commands.cli import main
 
 B0 = 17  # 32 x 32 map: 7 occupancy bits + 2 x 5 coordinate bits
 

@@ -6,8 +6,8 @@ import csv
 import pytest
 
 from protocol.errors import UserError
-from services.cli import main
-from services.cmd_loss import parse_rates
+from services.commands.cli import main
+from services.commands.cmd_loss import parse_rates
 
 
 def test_loss_sweep_end_to_end(tmp_path):

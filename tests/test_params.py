@@ -6,8 +6,9 @@ import pytest
 import yaml
 
 from protocol.errors import ConfigError, UserError
-from services.config import Scenario, SimSettings, Team, load_config, scenario_b0, trial_team
-from services.params import Params
+from services.core.scenario import Scenario, SimSettings, Team, scenario_b0
+from services.runtime.config import load_config, trial_team
+from services.core.params import Params
 from sim_vehicles.mapio import GridMap, save_map
 
 

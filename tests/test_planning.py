@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from services.planning import (
+from services.core.planning import (
     concat_paths,
     path_cost,
     plan_seeker,

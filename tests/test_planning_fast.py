@@ -99,8 +99,8 @@ GOLDEN: dict[str, dict] = {
 
 
 def _run(config: str, framework: str, trial: int, budget: int, max_steps: int | None = None):
-    from services.cmd_run import run_one
-    from services.config import load_config, trial_team
+    from services.runtime.runs import run_one
+    from services.runtime.config import load_config, trial_team
 
     sc = load_config(str(ROOT / "configs" / f"{config}.yaml"))
     if max_steps is not None:
@@ -118,13 +118,13 @@ if __name__ == "__main__":  # print GOLDEN for the code on sys.path (see the mod
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from services import planning  # noqa: E402
-from services.planning import plan_seeker, plan_seeker_reference, seeker_step_costs  # noqa: E402
+from services.core import planning  # noqa: E402
+from services.core.planning import plan_seeker, plan_seeker_reference, seeker_step_costs  # noqa: E402
 
 
 def test_extension_is_built():
     """``pip install -e .`` compiles services/_astar.c; without it every test below checks the fallback."""
-    assert planning._astar is not None, "services._astar missing: run pip install -e . (needs gcc)"
+    assert planning._astar is not None, "services.core._astar missing: run pip install -e . (needs gcc)"
 
 
 # -- hand-checked ------------------------------------------------------------
@@ -253,11 +253,11 @@ def test_fallback_warns_once_and_agrees(monkeypatch):
 @pytest.mark.parametrize("config", CONFIGS)
 def test_runs_match_the_reference_planner(config, monkeypatch):
     """Every framework, short horizon: the fast run equals a run forced onto plan_seeker_reference."""
-    import services.seeker
+    import services.core.seeker
 
     horizon = {"terrain32": 20, "terrain64": 8, "maze30": 20}[config]
     fast = [run_digest(_run(config, fw, 2, 9, horizon)) for fw in FRAMEWORKS]
-    monkeypatch.setattr(services.seeker, "plan_seeker", plan_seeker_reference)
+    monkeypatch.setattr(services.core.seeker, "plan_seeker", plan_seeker_reference)
     slow = [run_digest(_run(config, fw, 2, 9, horizon)) for fw in FRAMEWORKS]
     assert fast == slow
 

@@ -1,4 +1,4 @@
-"""services.report: statistics, the trade-off points, Tables 1-2, and the paper's observations decided from data."""
+"""services.experiments.report: statistics, the trade-off points, Tables 1-2, and the paper's observations decided from data."""
 from __future__ import annotations
 
 import math
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from services import report
+from services.experiments import report
 
 BUDGETS = [3, 9, 27]
 

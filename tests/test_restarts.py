@@ -31,9 +31,9 @@ from protocol.errors import UserError
 from protocol.ids import SUPPORTER_AGENT
 from protocol.messages import MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
 from protocol.wirelog_read import read_log, recover
-from services import checkpoint
-from services.launch_plan import ProcessSpec
-from services.supervisor import Supervisor
+from protocol import checkpoint
+from services.processes.launch_plan import ProcessSpec
+from services.processes.supervisor import Supervisor
 from test_agents import WorldLink
 from test_supervisor import live_with_token
 
@@ -70,7 +70,7 @@ class Launch:
         self.out = out
         env = dict(os.environ, FLYSEND_TEST_TOKEN=self.token, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "launch", "--config", CONFIG, "--framework", "milp1",
+            [sys.executable, "-m", "services.commands.cli", "launch", "--config", CONFIG, "--framework", "milp1",
              "--budget-cells", "9", "--out", str(out), "--watchdog-s", str(LAUNCH_TIMEOUT_S), *extra],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
@@ -177,8 +177,8 @@ def test_a_killed_recorder_fails_the_run_and_its_wire_log_keeps_every_complete_s
         by_step.setdefault(r.step, []).append(r)
     assert set(range(logged[-1] + 1)) <= set(by_step)
 
-    from services.config import load_config
-    from services.agents import RunSpec
+    from services.runtime.config import load_config
+    from services.processes.agents import RunSpec
 
     sc = load_config(CONFIG)
     spec = RunSpec(sc, "milp1", 9, sc.team, None, "run")
@@ -380,7 +380,7 @@ def _arm(svc, where: str, step: int) -> None:
 
 def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
     from protocol.bus import MemoryBus
-    from services.agents import ClockService, SeekerService, SupporterService
+    from services.processes.agents import ClockService, SeekerService, SupporterService
     from sim_vehicles.world import World
 
     sc = spec.sc
@@ -420,10 +420,10 @@ def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
 
 @pytest.fixture(scope="module")
 def maze_ref():
-    from services.agents import RunSpec
-    from services.cmd_run import make_transport
-    from services.config import load_config
-    from services.simulator import run_simulation
+    from services.processes.agents import RunSpec
+    from services.runtime.runs import make_transport
+    from services.runtime.config import load_config
+    from services.core.simulator import run_simulation
 
     sc = load_config("configs/maze30.yaml")
     spec = RunSpec(sc, "milp1", 9, sc.team, None, "restarts")
@@ -471,7 +471,7 @@ def test_a_restored_vehicle_carries_on_exactly_where_the_original_was(kind):
     """vehicle_state -> pickle -> restore_vehicle into a freshly built vehicle: a repeated tick is
     answered as before, and the next ticks (the mission / guided target in flight) move both alike."""
     from protocol.ids import agent_sysid
-    from services.config import load_config
+    from services.runtime.config import load_config
     from sim_vehicles.links import InProcessVehicleLink
     from sim_vehicles.sitl import restore_vehicle, scenario_cell_frame, vehicle_state
     from sim_vehicles.vehicle import SimVehicle
@@ -517,7 +517,7 @@ def test_a_restored_vehicle_carries_on_exactly_where_the_original_was(kind):
 
 
 def test_the_launcher_adds_restarts_the_clock_never_heard_of(tmp_path):
-    from services.launch_plan import reconcile_restarts
+    from services.processes.launch_plan import reconcile_restarts
 
     result = tmp_path / "result.json"
     result.write_text(json.dumps({"all_reached": True, "restarts": [{"process": "seeker2", "step": 11}]}))
@@ -533,7 +533,7 @@ def test_a_vehicle_call_that_fails_once_is_repeated_after_a_new_hello(maze_ref, 
     """What a mission upload to a just-restarted UAV looks like (it answers MISSION_ERROR to items of an
     upload it no longer knows): the supporter reconnects and uploads again; nothing else changes."""
     from protocol.vehicle_link import VehicleLinkError
-    from services.agents import SupporterService
+    from services.processes.agents import SupporterService
 
     spec, ref = maze_ref
     calls = {"connect": 0, "failed": 0}

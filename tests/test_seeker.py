@@ -7,9 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.messages import PathRequest
-from services.params import Params
-from services.planning import plan_seeker, seeker_step_costs
-from services.seeker import Seeker, path_data, path_uncertainty
+from services.core.params import Params
+from services.core.planning import plan_seeker, seeker_step_costs
+from services.core.seeker import Seeker, path_data, path_uncertainty
 
 PATH = [(0, 0), (1, 0), (2, 0), (3, 0), (3, 1), (3, 2), (3, 3), (4, 3)]  # l = 7
 

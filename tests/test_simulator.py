@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter, label
 
-from services.config import FRAMEWORKS, Scenario, SimSettings, Team
-from services.params import Params
-from services.simulator import DirectTransport, run_simulation
+from services.core.scenario import FRAMEWORKS, Scenario, SimSettings, Team
+from services.core.params import Params
+from services.core.simulator import DirectTransport, run_simulation
 
 MOVES4 = {(1, 0), (-1, 0), (0, 1), (0, -1)}
 TEAM = Team((3, 3), [((11, 0), (13, 15)), ((12, 1), (12, 13)), ((11, 15), (12, 8))])

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavcommon
 
-from services.config import load_config
+from services.runtime.config import load_config
 from sim_vehicles.sitl import scenario_cell_frame
 
 pytestmark = pytest.mark.timeout(90)
@@ -44,7 +44,7 @@ def frame():
 
 
 def start_sitl(*extra: str) -> tuple[subprocess.Popen, int]:
-    proc = subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", "uav", "--config", str(CONFIG),
+    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sitl", "uav", "--config", str(CONFIG),
                              "--link", "udpin:127.0.0.1:0", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -221,7 +221,7 @@ def test_scripted_gcs_connects_uploads_downloads_and_sees_every_item_reached(sit
 
 
 def test_scripted_gcs_ugv_refuses_and_says_so(frame):
-    proc = subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", "ugv", "--seeker", "1", "--config",
+    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sitl", "ugv", "--seeker", "1", "--config",
                              str(CONFIG), "--link", "udpin:127.0.0.1:0", "--lockstep"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -322,7 +322,7 @@ def test_mavsdk_uploads_downloads_and_completes_the_mission(sitl, frame):
     (["uav", "--home", "north", "--link", "udpin:127.0.0.1:0"], "--home: expected LAT,LON[,ALT]"),
 ])
 def test_sitl_user_errors_are_one_line(argv, message, capsys):
-    from sim_vehicles.sitl import main
+    from services.commands.cmd_sitl import main
 
     assert main([*argv, "--config", str(CONFIG)]) == 2
     err = capsys.readouterr().err
@@ -333,9 +333,9 @@ def test_sitl_user_errors_are_one_line(argv, message, capsys):
 def test_sitl_start_cells_come_from_the_team(trial):
     import argparse
 
-    from services.cli import OneLineParser
-    from services.config import trial_team
-    from sim_vehicles.sitl import build_vehicle, register
+    from services.commands.cli import OneLineParser
+    from services.runtime.config import trial_team
+    from services.commands.cmd_sitl import build_vehicle, register
 
     parser = OneLineParser(prog="flysend")
     register(parser.add_subparsers(dest="command"))

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launch_plan import ProcessSpec
-from services.supervisor import EXIT_WATCHDOG, Supervisor, describe_status
+from services.processes.launch_plan import ProcessSpec
+from services.processes.supervisor import EXIT_WATCHDOG, Supervisor, describe_status
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -206,8 +206,8 @@ def test_describe_status():
 LAUNCHER = textwrap.dedent("""\
     import sys
     sys.path.insert(0, {root!r})
-    from services.launch_plan import ProcessSpec
-    from services.supervisor import Supervisor
+    from services.processes.launch_plan import ProcessSpec
+    from services.processes.supervisor import Supervisor
     child, token = sys.argv[1], sys.argv[2]
     env = {{"PYTHONUNBUFFERED": "1", "FLYSEND_TEST_TOKEN": token}}
     def spec(name, *opts):

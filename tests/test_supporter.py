@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.messages import PathRequest
-from services.exploration import exploration_path
-from services.params import Params
-from services.supporter import Supporter
+from services.core.exploration import exploration_path
+from services.core.params import Params
+from services.core.supporter import Supporter
 from sim_vehicles.world import World
 
 

@@ -15,17 +15,18 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from protocol.errors import UserError
-from services import cmd_sweep, experiments
-from services.cli import OneLineParser
-from services.config import load_config
-from services.experiments import RunSpec, parse_budgets, plan_runs, run_key, run_sweep
+from services.commands import cmd_sweep
+from services.experiments import sweep as experiments
+from services.commands.cli import OneLineParser
+from services.runtime.config import load_config
+from services.experiments.sweep import RunSpec, parse_budgets, plan_runs, run_key, run_sweep
 
 REPO = Path(__file__).resolve().parent.parent
 MILP = {"milp0", "milp1"}
 
 
 def cli(argv: list[str]) -> int:
-    """The flysend CLI with only the sweep commands (services.cli wires them in COMMAND_MODULES)."""
+    """The flysend CLI with only the sweep commands (services.commands.cli wires them in COMMAND_MODULES)."""
     parser = OneLineParser(prog="flysend")
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
     sub.required = True

@@ -20,7 +20,7 @@ import pytest
 from protocol.codec import frame_info
 from protocol.mavlink_link import MavlinkVehicleLink
 from protocol.vehicle_link import VehicleLinkError
-from services.config import load_config
+from services.runtime.config import load_config
 from sim_vehicles.links import InProcessVehicleLink
 from sim_vehicles.mapio import GridMap, save_map
 from sim_vehicles.sitl import scenario_cell_frame
@@ -61,7 +61,7 @@ def scenario(tmp_path_factory):
 
 
 def _spawn_sitl(config: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "sim_vehicles.sitl", *args, "--config", str(config),
+    return subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sitl", *args, "--config", str(config),
                              "--link", "udpin:127.0.0.1:0", "--lockstep"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})

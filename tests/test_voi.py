@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from services.voi import (
+from services.core.voi import (
     explored_waypoints,
     informative_mask,
     region_of_interest,

@@ -348,10 +348,10 @@ def test_a_whole_run_through_the_acl_router_equals_the_simulator(zbus, tls_dir, 
     """Every frame of a real lockstep run (and every subscriber count) passes the rules."""
     from test_agents import run_services, same
 
-    from services.agents import RunSpec
-    from services.cmd_run import make_transport
-    from services.config import load_config, trial_team
-    from services.simulator import run_simulation
+    from services.processes.agents import RunSpec
+    from services.runtime.runs import make_transport
+    from services.runtime.config import load_config, trial_team
+    from services.core.simulator import run_simulation
 
     sc = load_config("configs/maze30.yaml")
     team = trial_team(sc, 1)

@@ -1,7 +1,7 @@
 """``flysend sweep`` and ``flysend reproduce``: the paper's Section IV evaluation (Figures 6-7, Tables 1-2).
 
-See :mod:`services.experiments` for the run list, the resumable store and the
-executors, :mod:`services.report` for the files written.
+See :mod:`services.experiments.sweep` for the run list, the resumable store and the
+executors, :mod:`services.experiments.report` for the files written.
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from protocol.errors import UserError
-from services.experiments import (DEFAULT_BUDGETS, DEFAULT_FRAMEWORKS, SweepResult, code_version, parse_budgets,
+from services.experiments.sweep import (DEFAULT_BUDGETS, DEFAULT_FRAMEWORKS, SweepResult, code_version, parse_budgets,
                                   parse_frameworks, run_sweep)
 
 REPRODUCE_CONFIGS = ("configs/terrain32.yaml", "configs/terrain64.yaml", "configs/maze30.yaml")
@@ -31,7 +31,7 @@ def _int(minimum: int, what: str):
 
 def write_outputs(res: SweepResult, sc, *, quiet: bool = False) -> dict[str, Path]:
     """summary.csv, team.csv, table.md and tradeoff.png for one sweep."""
-    from services import report
+    from services.experiments import report
 
     rows = [report.record_row(r) for r in res.records]
     team_rows = [report.record_row(r) for r in res.team_records]
@@ -49,7 +49,7 @@ def write_outputs(res: SweepResult, sc, *, quiet: bool = False) -> dict[str, Pat
 
 
 def _sweep_one(config: str, out: Path, args: argparse.Namespace, frameworks, budgets) -> tuple[SweepResult, object]:
-    from services.config import load_config
+    from services.runtime.config import load_config
 
     sc = load_config(config)
     res = run_sweep(sc, out, frameworks=frameworks, budgets=budgets, trials=args.trials, seed=args.seed,
@@ -77,7 +77,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from services import report
+    from services.experiments import report
 
     frameworks = parse_frameworks(DEFAULT_FRAMEWORKS)
     budgets = parse_budgets(args.budget_cells)
@@ -140,7 +140,7 @@ def register(sub) -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    from services.cli import OneLineParser
+    from services.commands.cli import OneLineParser
 
     parser = OneLineParser(prog="flysend")
     register(parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser))

@@ -30,8 +30,9 @@ def parse_rates(text: str) -> list[float]:
 
 def cmd_loss_sweep(args: argparse.Namespace) -> int:
     from protocol.faults import LinkModel, LinkPlan
-    from services.config import FRAMEWORK_LABELS, load_config
-    from services.experiments import parse_frameworks, run_sweep
+    from services.core.scenario import FRAMEWORK_LABELS
+    from services.runtime.config import load_config
+    from services.experiments.sweep import parse_frameworks, run_sweep
 
     rates = parse_rates(args.loss)
     frameworks = parse_frameworks(args.frameworks)
@@ -91,7 +92,7 @@ def draw_loss(rows: list[dict], path: Path, frameworks, labels, title: str) -> P
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(title)
-    from services.figures import save_figure
+    from services.experiments.figures import save_figure
 
     return save_figure(fig, path)
 

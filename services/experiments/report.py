@@ -36,7 +36,7 @@ PAPER = {"ui": (6637.6, 0), "fi1": (1979.0, 9996), "milp1": (1957.3, 1041),
 
 
 def record_row(rec: Mapping) -> dict:
-    """A sweep record (services.experiments) as a summary row."""
+    """A sweep record (services.experiments.sweep) as a summary row."""
     res = rec.get("result") or {}
     seekers = res.get("seekers") or []
     return {
@@ -210,7 +210,7 @@ def draw_tradeoff(rows: Sequence[Mapping], path: str | Path, *, title: str = "")
         ax.legend(fontsize=8, loc="best")
     if title:
         fig.suptitle(title, fontsize=11)
-    from services.figures import save_figure
+    from services.experiments.figures import save_figure
 
     return save_figure(fig, path)
 

@@ -62,7 +62,7 @@ DEFAULT_FRAMEWORKS = "ui,fi0,fi1,milp0,milp1"
 DEFAULT_TABLE_BUDGET = 27
 CODE_PACKAGES = ("services", "protocol", "sim_vehicles")
 # Presentation only: changing how results are drawn must not rerun the simulations.
-PRESENTATION_FILES = frozenset({"services/report.py", "services/cmd_sweep.py"})
+PRESENTATION_FILES = frozenset({"services/experiments/report.py", "services/commands/cmd_sweep.py"})
 CODE_SUFFIXES = (".py", ".xml", ".c", ".h", ".pyx")  # sources, not build products
 BLAS_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 STORE_FORMAT = 1
@@ -107,7 +107,7 @@ def parse_budgets(text: str, *, option: str = "--budget-cells") -> list[int]:
 
 def parse_frameworks(text: str) -> list[str]:
     """Framework names from ``ui,fi0,milp1`` in the order given (duplicates dropped)."""
-    from services.config import FRAMEWORKS
+    from services.core.scenario import FRAMEWORKS
 
     names = [t.strip().lower() for t in (text or "").split(",") if t.strip()]
     if not names:
@@ -119,7 +119,7 @@ def parse_frameworks(text: str) -> list[str]:
 
 
 def is_milp(framework: str) -> bool:
-    from services.config import FRAMEWORKS
+    from services.core.scenario import FRAMEWORKS
 
     return FRAMEWORKS[framework][0] == "milp"
 
@@ -174,7 +174,7 @@ def code_version() -> str:
 
 def source_version() -> str:
     """Hash of those source files as they are on disk now: the code a freshly started worker runs."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
     for pkg in CODE_PACKAGES:
         for path in sorted((root / pkg).rglob("*")):
@@ -257,8 +257,8 @@ class RunStore:
 
 def simulate(sc, spec: RunSpec) -> dict:
     """The default runner: one in-process run through the real frames, no wire log."""
-    from services.cmd_run import run_one
-    from services.config import trial_team
+    from services.runtime.runs import run_one
+    from services.runtime.config import trial_team
 
     team = sc.team if spec.trial is None else trial_team(sc, spec.trial, spec.seed)
     budget = spec.budget if spec.budget is not None else sc.sim.budget_cells
@@ -294,7 +294,7 @@ def _worker_init() -> None:
     # The parent decides what Ctrl-C means; a worker killed mid-run would break the pool.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # Import the code that makes results, then hash the files: the version then names the code this worker runs.
-    import services.cmd_run  # noqa: F401
+    import services.runtime.runs  # noqa: F401
     code_version()
 
 

@@ -15,7 +15,6 @@ version.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import threading
 import time
@@ -84,7 +83,7 @@ def run_once(sc, team, trial: int, framework: str, budget: int, rate_hz: float |
     from dataclasses import replace
 
     from protocol.ids import agent_sysid
-    from services.agents import ClockService, RunSpec, SeekerService, SupporterService
+    from services.processes.agents import ClockService, RunSpec, SeekerService, SupporterService
     from sim_vehicles.links import InProcessVehicleLink
     from sim_vehicles.sitl import scenario_cell_frame
     from sim_vehicles.vehicle import SimVehicle
@@ -177,24 +176,8 @@ def summarize(runs: list[dict]) -> dict:
     return {"modes": modes, "rss_mb": mem}
 
 
-def cmd_bench_load(args: argparse.Namespace) -> int:
-    from services.config import load_config
-
-    out = Path(args.out)
-    cfg = make_world(out / "world", args.size, args.seekers, args.n_h, args.seed)
-    sc = load_config(cfg)
-    deadline = time.monotonic() + 60.0 * args.minutes
-    modes = {"lockstep": [None], "realtime": [args.rate], "both": [None, args.rate]}[args.mode]
-    buses = open_buses(1 + len(sc.team.seekers))
-    try:
-        return _soak(args, sc, out, buses, modes, deadline)
-    finally:
-        for b in buses:
-            b.close()
-
-
 def _soak(args, sc, out: Path, buses, modes, deadline) -> int:
-    from services.config import trial_team
+    from services.runtime.config import trial_team
 
     runs: list[dict] = []
     trial = 0
@@ -220,20 +203,3 @@ def _soak(args, sc, out: Path, buses, modes, deadline) -> int:
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
     print(f"results: {out / 'load.json'}")
     return 0 if all(m["missed_steps"] == 0 for m in summary["modes"].values()) else 1
-
-
-def register(sub) -> None:
-    p = sub.add_parser("bench-load", help="load/soak benchmark: a big map, many seekers, over Zenoh (not CI)")
-    p.add_argument("--size", type=int, default=128, help="map side in cells (default: %(default)s)")
-    p.add_argument("--seekers", type=int, default=20, help="seekers (default: %(default)s)")
-    p.add_argument("--n-h", type=int, default=15, help="supporter window (default: %(default)s)")
-    p.add_argument("--framework", default="milp1", help="framework (default: %(default)s)")
-    p.add_argument("--budget-cells", type=int, default=60, help="budget in cells (default: %(default)s)")
-    p.add_argument("--rate", type=float, default=10.0, help="free-running tick rate, Hz (default: %(default)s)")
-    p.add_argument("--mode", choices=("lockstep", "realtime", "both"), default="both")
-    p.add_argument("--minutes", type=float, default=10.0, help="soak duration (default: %(default)s)")
-    p.add_argument("--runs", type=int, default=0, help="run this many trials instead of soaking for --minutes")
-    p.add_argument("--max-steps", type=int, default=None, help="cap each run's steps")
-    p.add_argument("--seed", type=int, default=0, help="terrain and team seed (default: %(default)s)")
-    p.add_argument("--out", default="out/load", help="output directory (default: %(default)s)")
-    p.set_defaults(func=cmd_bench_load)

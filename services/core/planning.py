@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 try:
-    from services import _astar
+    from services.core import _astar
 except ImportError:  # not compiled: plan_seeker falls back to plan_seeker_reference
     _astar = None
 
@@ -63,7 +63,7 @@ def plan_seeker(step_costs: np.ndarray, start: Cell, goal: Cell, lambda1: float)
     and A* returns a path of minimum eq. (3) cost. Returns the cell list from
     ``start`` to ``goal`` inclusive, or None when the goal cannot be reached.
 
-    Runs the compiled port (``services._astar``) of
+    Runs the compiled port (``services.core._astar``) of
     :func:`plan_seeker_reference`: the same pops, pushes and double
     arithmetic, hence the same path, tie-breaks included. Without the
     extension it warns once and runs the reference.
@@ -88,7 +88,7 @@ def _warn_no_extension() -> None:
     global _warned
     if not _warned:
         _warned = True
-        warnings.warn("services._astar is not built (pip install -e . compiles it): "
+        warnings.warn("services.core._astar is not built (pip install -e . compiles it): "
                       "the seeker A* runs in pure Python, 10-40x slower", RuntimeWarning, stacklevel=3)
 
 

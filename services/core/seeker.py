@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.messages import Cell, CellsAck, CellValue, MapCells, PathRequest, SensorPatch
-from services.params import Params
-from services.planning import plan_seeker, seeker_step_costs
+from services.core.params import Params
+from services.core.planning import plan_seeker, seeker_step_costs
 
 
 def path_data(path: list[Cell], known: np.ndarray, m: int) -> list[Cell]:

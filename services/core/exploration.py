@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from protocol.messages import Cell
-from services.planning import concat_paths, plan_supporter, supporter_distance
+from services.core.planning import concat_paths, plan_supporter, supporter_distance
 
 
 def _lanes(size: int, n: int) -> list[int]:

@@ -10,14 +10,13 @@ One invocation measures, on one machine in one process (plus a small worker pool
 * ``scaling`` — the same per-step times on generated terrains of 32..256 cells
   a side and teams of 1..20 seekers (MILP1, a fixed number of steps each);
 * ``sweep`` — runs and trials per second of a sweep on a process pool
-  (``services.experiments.run_sweep`` when it is there, else a plain pool).
+  (``services.experiments.sweep.run_sweep`` when it is there, else a plain pool).
 
 Writes ``DIR/bench.json`` and ``DIR/bench.md`` (tables for the README). Timing
 wraps the algorithm functions from outside; the algorithms never read a clock.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -31,12 +30,12 @@ from collections import defaultdict
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ("terrain32", "terrain64", "maze30")
 FRAMEWORKS = ("ui", "fi0", "fi1", "milp0", "milp1")
 SIZES = (32, 64, 128, 256)
 TEAMS = (1, 5, 10, 20)
-SWEEP_BUDGETS = (3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 40, 50, 60)  # services.experiments.DEFAULT_BUDGETS
+SWEEP_BUDGETS = (3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 40, 50, 60)  # services.experiments.sweep.DEFAULT_BUDGETS
 REPRODUCTION_RUNS = 50 * 3 * (3 + 2 * len(SWEEP_BUDGETS))
 PARTS = ("voi", "allocation", "selection", "exploration", "supporter_step", "seeker_planning")
 
@@ -117,9 +116,9 @@ def _timed(fn: Callable, timer: PartTimer, part: str, *, step_boundary: bool = F
 
 @contextlib.contextmanager
 def instrumented(timer: PartTimer) -> Iterator[PartTimer]:
-    """Patch the names services.supporter / services.seeker call, restore them afterwards."""
-    import services.seeker as seeker_mod
-    import services.supporter as sup_mod
+    """Patch the names services.core.supporter / services.core.seeker call, restore them afterwards."""
+    import services.core.seeker as seeker_mod
+    import services.core.supporter as sup_mod
 
     patches = [(sup_mod, name, "voi") for name in
                ("region_of_interest", "transfer_map", "value_of_information", "informative_mask")]
@@ -162,15 +161,15 @@ def _parts_summary(timer: PartTimer) -> dict:
 
 # -- the measurements ----------------------------------------------------------
 def _scenario(config: str):
-    from services.config import load_config
+    from services.runtime.config import load_config
 
     return load_config(ROOT / "configs" / f"{config}.yaml")
 
 
 def bench_frameworks(plan: Plan, log: Callable[[str], None]) -> tuple[dict, dict]:
     """Wall time per trial of each framework on each map, and the per-step parts of those runs."""
-    from services.cmd_run import run_one
-    from services.config import trial_team
+    from services.runtime.runs import run_one
+    from services.runtime.config import trial_team
 
     walls: dict = {}
     parts: dict = {}
@@ -200,7 +199,7 @@ def bench_frameworks(plan: Plan, log: Callable[[str], None]) -> tuple[dict, dict
 
 def scaled_scenario(size: int, seekers: int, steps: int, seed: int = 0):
     """A generated ``size`` x ``size`` terrain with a random team of ``seekers``, capped at ``steps``."""
-    from services.config import Team
+    from services.core.scenario import Team
     from sim_vehicles.teams import random_team
     from sim_vehicles.worldgen import terrain
 
@@ -214,7 +213,7 @@ def scaled_scenario(size: int, seekers: int, steps: int, seed: int = 0):
 
 def bench_scaling(plan: Plan, log: Callable[[str], None]) -> list[dict]:
     """Per-step times on generated maps of each size with each team size (MILP1, the config budget)."""
-    from services.cmd_run import run_one
+    from services.runtime.runs import run_one
 
     rows = []
     for size in plan.sizes:
@@ -235,8 +234,8 @@ def bench_scaling(plan: Plan, log: Callable[[str], None]) -> list[dict]:
 
 def _pool_run(args: tuple) -> float:
     config, fw, budget, trial = args
-    from services.cmd_run import run_one
-    from services.config import trial_team
+    from services.runtime.runs import run_one
+    from services.runtime.config import trial_team
 
     sc = _scenario(config)
     t0 = time.perf_counter()
@@ -247,7 +246,7 @@ def _pool_run(args: tuple) -> float:
 def bench_sweep(plan: Plan, log: Callable[[str], None]) -> dict:
     """Runs and trials per second of a sweep on ``plan.jobs`` worker processes."""
     try:
-        from services import experiments
+        from services.experiments import sweep as experiments
     except ImportError:
         experiments = None
     per_trial = sum(len(plan.sweep_budgets) if fw.startswith("milp") else 1 for fw in FRAMEWORKS)
@@ -255,7 +254,7 @@ def bench_sweep(plan: Plan, log: Callable[[str], None]) -> dict:
     runs = 0
     how = "ProcessPoolExecutor over run_one"
     if experiments is not None and hasattr(experiments, "run_sweep"):
-        how = "services.experiments.run_sweep (fresh store)"
+        how = "services.experiments.sweep.run_sweep (fresh store)"
         with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as devnull:
             for config in plan.sweep_configs:
                 res = experiments.run_sweep(_scenario(config), Path(tmp) / config, frameworks=list(FRAMEWORKS),
@@ -285,7 +284,7 @@ def machine_facts() -> dict:
     import numpy
     import scipy
 
-    from services import planning
+    from services.core import planning
 
     try:
         from importlib.metadata import version
@@ -361,23 +360,3 @@ def write_report(doc: dict, out: Path) -> tuple[Path, Path]:
     j.write_text(json.dumps(doc, indent=2) + "\n")
     md.write_text(to_markdown(doc))
     return j, md
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    from protocol.errors import UserError
-
-    if args.jobs is not None and args.jobs < 1:
-        raise UserError(f"--jobs: must be >= 1 (got {args.jobs})")
-    doc = run_benchmarks(args.quick, args.jobs)
-    j, md = write_report(doc, Path(args.out))
-    print(md.read_text())
-    print(f"bench: {j} and {md} ({doc['total_s']} s)")
-    return 0
-
-
-def register(sub) -> None:
-    p = sub.add_parser("bench", help="measure run, step and sweep speed on this machine; write bench.json/bench.md")
-    p.add_argument("--quick", action="store_true", help="a small version (well under a minute)")
-    p.add_argument("--jobs", type=int, help="worker processes of the sweep (default: min(2, cores))")
-    p.add_argument("--out", default="out/bench", help="output directory (default: %(default)s)")
-    p.set_defaults(func=cmd_bench)

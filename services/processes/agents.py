@@ -1,9 +1,9 @@
 """The agent services: thin process adapters around the same algorithm objects.
 
-Each service owns one algorithm object (``services.seeker.Seeker`` or
-``services.supporter.Supporter``), a vehicle link (``protocol.vehicle_link``)
+Each service owns one algorithm object (``services.core.seeker.Seeker`` or
+``services.core.supporter.Supporter``), a vehicle link (``protocol.vehicle_link``)
 and the bus, and runs the lockstep step of docs/hil.md — the step order of
-``services.simulator``, so a multi-process run equals the in-process run
+``services.core.simulator``, so a multi-process run equals the in-process run
 number for number. The clock service ticks, records the wire log and writes
 ``result.json``.
 
@@ -29,11 +29,11 @@ from protocol.faults import FaultyBus, LinkPlan
 from protocol.ids import SUPPORTER_AGENT
 from protocol.messages import CellsAck, MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
 from protocol.vehicle_link import VehicleLink, VehicleLinkError
-from services.checkpoint import VEHICLE_RESUMED_TEXT, Checkpoint
-from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
-from services.seeker import Seeker
-from services.simulator import RunResult, SeekerResult
-from services.supporter import Supporter
+from protocol.checkpoint import VEHICLE_RESUMED_TEXT, Checkpoint
+from services.core.scenario import FRAMEWORKS, Scenario, Team, scenario_b0
+from services.core.seeker import Seeker
+from services.core.simulator import RunResult, SeekerResult
+from services.core.supporter import Supporter
 
 UAV_LOOKAHEAD = 64
 """Cells of the supporter's upcoming path loaded into the UAV's mission at once."""
@@ -578,7 +578,7 @@ class ClockService:
         self.writer = None
         if self.out is not None and wire_log:
             from protocol.wirelog import WireLogWriter
-            from services.cmd_run import run_metadata
+            from services.runtime.runs import run_metadata
 
             self.out.mkdir(parents=True, exist_ok=True)
             self.writer = WireLogWriter(self.out / "wire.mcap",
@@ -598,7 +598,7 @@ class ClockService:
                     return v
 
     def _record(self, step: int) -> None:
-        from services.recording import STEP_NS
+        from services.runtime.recording import STEP_NS
 
         frames = self.tap.drain()
         self._tap_done += sum(1 for key, _ in frames if keys.parse_key(key)[0] == "done")
@@ -668,7 +668,7 @@ class ClockService:
                 self.writer.close()
         res = self.result(reports, step)
         if self.out is not None:
-            from services.cmd_run import write_result
+            from services.runtime.runs import write_result
 
             write_result(res, self.out)
         return res

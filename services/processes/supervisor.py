@@ -41,7 +41,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
-from services.launch_plan import ProcessSpec, child_env
+from services.processes.launch_plan import ProcessSpec, child_env
 
 EXIT_WATCHDOG = 124
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}

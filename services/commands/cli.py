@@ -12,14 +12,14 @@ import sys
 
 # module path -> its register() adds one or more sub-commands.
 COMMAND_MODULES = [
-    "services.cmd_run",
-    "services.launch_plan",
-    "services.cmd_service",
-    "services.cmd_sweep",
-    "services.cmd_loss",
-    "services.bench",
-    "services.loadtest",
-    "sim_vehicles.sitl",
+    "services.commands.cmd_run",
+    "services.commands.cmd_launch",
+    "services.commands.cmd_service",
+    "services.commands.cmd_sweep",
+    "services.commands.cmd_loss",
+    "services.commands.cmd_bench",
+    "services.commands.cmd_bench_load",
+    "services.commands.cmd_sitl",
     "protocol.logcli",
 ]
 

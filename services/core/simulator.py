@@ -30,9 +30,9 @@ import numpy as np
 
 from protocol.messages import Cell, CellsAck, MapCells, PathRequest
 from protocol.transport import DirectTransport
-from services.config import FRAMEWORKS, Scenario, Team, scenario_b0
-from services.seeker import Seeker
-from services.supporter import Supporter
+from services.core.scenario import FRAMEWORKS, Scenario, Team, scenario_b0
+from services.core.seeker import Seeker
+from services.core.supporter import Supporter
 from sim_vehicles.world import World
 
 SUPPORTER_ID = 0

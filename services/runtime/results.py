@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.simulator import RunResult, SeekerResult
+from services.core.simulator import RunResult, SeekerResult
 
 
 def _atomic(path: Path, data: bytes) -> None:

@@ -14,13 +14,13 @@ import sys
 from pathlib import Path
 
 from protocol.errors import UserError
-from services.argtypes import positive_float, positive_int
+from services.commands.argtypes import positive_float, positive_int
 
 
 def _spec(args: argparse.Namespace):
     from protocol.keys import check_run_id
-    from services.agents import RunSpec
-    from services.cmd_run import resolve_scenario
+    from services.processes.agents import RunSpec
+    from services.commands.scenario_args import resolve_scenario
 
     sc, team, budget = resolve_scenario(args)
     try:
@@ -41,7 +41,7 @@ def _bus(args: argparse.Namespace):
 
 
 def _signing(args: argparse.Namespace):
-    from services.cmd_run import signing_config
+    from services.runtime.runs import signing_config
 
     return signing_config(getattr(args, "signing_key_file", None))
 
@@ -101,7 +101,7 @@ def _install_signal_handlers() -> None:
 
 
 def cmd_clock(args: argparse.Namespace) -> int:
-    from services.agents import ClockService, ServiceError
+    from services.processes.agents import ClockService, ServiceError
 
     _install_signal_handlers()
     spec = _spec(args)
@@ -125,7 +125,7 @@ def cmd_clock(args: argparse.Namespace) -> int:
 
 def _run_agent(args: argparse.Namespace, agent: int) -> int:
     from protocol.vehicle_link import VehicleLinkError
-    from services.agents import SeekerService, ServiceError, SupporterService
+    from services.processes.agents import SeekerService, ServiceError, SupporterService
 
     _install_signal_handlers()
     spec = _spec(args)
@@ -158,7 +158,7 @@ def _run_agent(args: argparse.Namespace, agent: int) -> int:
 
 def add_common(p: argparse.ArgumentParser) -> None:
     from protocol.zenoh_config import add_zenoh_args
-    from services.cmd_run import add_scenario_args
+    from services.commands.scenario_args import add_scenario_args
 
     add_scenario_args(p)
     p.add_argument("--run-id", default="run", help="the run's key prefix on the bus (default: %(default)s)")
@@ -197,6 +197,6 @@ def register(sub) -> None:
 
 
 if __name__ == "__main__":
-    from services.cli import main
+    from services.commands.cli import main
 
     sys.exit(main(["service", *sys.argv[1:]]))

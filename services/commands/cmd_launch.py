@@ -1,0 +1,91 @@
+"""``flysend launch`` (and the debugging ``flysend plan``): one run as separate processes (docs/hil.md)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from services.processes.launch_plan import DEFAULT_RUN_ID, TOPOLOGIES, _local_argv, format_plan, plan, reconcile_restarts
+
+
+def add_launch_args(p: argparse.ArgumentParser) -> None:
+    from services.commands.scenario_args import add_scenario_args
+
+    add_scenario_args(p)
+    p.add_argument("--out", required=True, help="output directory (result.json, wire.mcap, logs/)")
+    p.add_argument("--run-id", default=DEFAULT_RUN_ID,
+                   help="bus key prefix flysend/<run-id>/ (default: %(default)s)")
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from protocol.keys import check_run_id
+    from protocol.errors import UserError
+    from services.core.scenario import FRAMEWORK_LABELS
+    from services.processes.supervisor import Supervisor
+
+    try:
+        check_run_id(args.run_id)
+    except ValueError as exc:
+        raise UserError(f"--run-id: {exc}") from None
+    from protocol import checkpoint
+
+    out = Path(args.out)
+    state = out / "state"
+    checkpoint.clear(state)  # a restart must never load another run's state
+    # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
+    specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
+             for s in plan(args, topology="local")]
+    with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
+                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"}) as sup:
+        rc = sup.wait()
+    result = out / "result.json"
+    if rc == 0 and result.exists():
+        from services.experiments.tables import table1
+
+        data = reconcile_restarts(result, sup.restarts)
+        seekers = [SimpleNamespace(cost=s["cost"], reached=s["reached"]) for s in data["seekers"]]
+        row = SimpleNamespace(seekers=seekers, total_cost=data["total_cost"], cells_sent=data["cells_sent"])
+        print(table1([(FRAMEWORK_LABELS.get(args.framework, args.framework), row)]))
+        print(f"result: {result}  wire log: {out / 'wire.mcap'}  logs: {out / 'logs'}")
+        if data.get("restarts"):
+            print("restarts: " + ", ".join(f"{r['process']} (step {r['step']})" for r in data["restarts"]))
+        return 0 if data.get("all_reached", False) else 1
+    return rc
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    specs = plan(args, topology=args.topology)
+    print(format_plan(specs))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("launch", help="run one scenario as separate processes over Zenoh and MAVLink (docs/hil.md)")
+    add_launch_args(p)
+    p.add_argument("--watchdog-s", type=float, default=None, metavar="S",
+                   help="abort the run after S seconds of wall time (default: no limit)")
+    p.add_argument("--grace-s", type=float, default=5.0, metavar="S",
+                   help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
+    p.add_argument("--max-restarts", type=_non_negative_int, default=3, metavar="N",
+                   help="restart a service or vehicle that dies up to N times, from its checkpoint "
+                        "(default: %(default)s; the clock is never restarted)")
+    p.set_defaults(func=cmd_launch)
+
+    # No help=: Python 3.11 lists even a SUPPRESSed sub-command; without help it is not listed.
+    d = sub.add_parser("plan",
+                       description="debug: print the command lines `flysend launch` would start")
+    add_launch_args(d)
+    d.add_argument("--topology", choices=TOPOLOGIES, default="local")
+    d.set_defaults(func=cmd_plan)
