@@ -20,6 +20,7 @@ import time
 from protocol.errors import UserError
 from protocol.geo import CellFrame
 from protocol.udp import UdpEndpoint
+from sim_vehicles.vehicle import BROADCAST_TYPES
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 """Home (lat, lon, alt AMSL) of the local NED origin: the PX4 SITL default, Zurich."""
@@ -46,8 +47,11 @@ def scenario_cell_frame(sc, home: tuple[float, float, float] = DEFAULT_HOME) -> 
                      home_lat_deg=home[0], home_lon_deg=home[1], home_alt_m=home[2])
 
 
-def make_framer(vehicle, signing_key_file: str | None = None):
-    """The vehicle's framer, signing with the configured key (timestamps from the monotonic ``now``)."""
+def make_framer(vehicle, signing_key_file: str | None = None, *, gcs: bool = False, dialect_out: bool | None = None):
+    """One link's framer, signing with the configured key (timestamps from the monotonic ``now``).
+
+    ``gcs``: a ground-station link (PX4's default streams; the dialect's own messages only with
+    ``dialect_out``)."""
     import os
 
     from protocol.mavlink_link import signing_offset
@@ -56,50 +60,75 @@ def make_framer(vehicle, signing_key_file: str | None = None):
 
     key = load_signing_key(os.environ, signing_key_file)
     if key is None:
-        return VehicleFramer(vehicle)
-    return VehicleFramer(vehicle, signing_key=key, signing_offset_s=signing_offset(time.time(), time.monotonic()))
+        return VehicleFramer(vehicle, gcs=gcs, dialect_out=dialect_out)
+    return VehicleFramer(vehicle, signing_key=key, signing_offset_s=signing_offset(time.time(), time.monotonic()),
+                         gcs=gcs, dialect_out=dialect_out)
 
 
-def serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _Persist | None = None) -> int:
+def _counters(framers) -> dict:
+    """Every link's counters, summed."""
+    total: dict = {"accepted": 0, "rejected": {}, "refused": {}, "ignored": 0}
+    for f in framers:
+        c = f.counters()
+        total["accepted"] += c["accepted"]
+        total["ignored"] += c["ignored"]
+        for reason, n in c["rejected"].items():
+            total["rejected"][reason] = total["rejected"].get(reason, 0) + n
+        total["refused"] = c["refused"]  # the vehicle's, the same for every link
+    total["rejected"] = dict(sorted(total["rejected"].items()))
+    return total
+
+
+def serve(vehicle, framers, endpoints: list[UdpEndpoint], kind: str, persist: _Persist | None = None) -> int:
+    """Serve ``endpoints[i]`` with ``framers[i]`` (one framer for all of them: the old single-link form)
+    until SIGINT / SIGTERM."""
+    if not isinstance(framers, (list, tuple)):
+        framers = [framers] * len(endpoints)
+    links = list(zip(endpoints, framers))
+    distinct = list({id(f): f for f in framers}.values())
     stop = []
 
     def on_signal(signum, frame) -> None:
         stop.append(signum)
 
+    def send_all(msgs, obs=()) -> None:
+        for e, fr in links:
+            for f in fr.frames(list(msgs) + ([] if fr.gcs else list(obs))):
+                e.send(f)
+
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         print(f"{kind} sysid {vehicle.sysid} ready on {' '.join(e.url for e in endpoints)}", flush=True)
         tick = 0.05 if vehicle.lockstep else min(0.05, 0.5 / vehicle.steps_per_s)
-        socks = {e.fileno(): e for e in endpoints}
+        socks = {e.fileno(): (e, fr) for e, fr in links}
         while not stop:
             now = time.monotonic()
-            for f in framer.poll(now):
-                for e in endpoints:
+            events, obs = vehicle.advance(now)
+            send_all(events, obs)
+            for e, fr in links:
+                for f in fr.telemetry(now):
                     e.send(f)
             try:
                 ready, _, _ = select.select(list(socks), [], [], tick)
             except InterruptedError:
                 continue
             for fd in ready:
-                e = socks[fd]
+                e, fr = socks[fd]
                 while (got := e.recv()) is not None:
                     data, addr = got
-                    replies = framer.feed(data, time.monotonic())
+                    replies = fr.handle(data, time.monotonic())
                     # Saved before answering: what a companion has seen is in the checkpoint.
-                    for f in persist.after_input(framer, bool(endpoints[0].peers)) if persist is not None else ():
-                        for other in endpoints:
-                            other.send(f)
-                    for frame, broadcast in replies:
-                        if broadcast:
-                            for other in endpoints:
-                                other.send(frame)
-                        else:
-                            e.send_to(frame, addr)
+                    if persist is not None:
+                        send_all(persist.after_input(bool(endpoints[0].peers)))
+                    broadcast = [m for m in replies if m.get_type() in BROADCAST_TYPES]
+                    send_all(broadcast)
+                    for f in fr.frames(m for m in replies if m.get_type() not in BROADCAST_TYPES):
+                        e.send_to(f, addr)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
     # What a hostile or keyless peer tried: frames dropped per reason, commands refused.
-    print(f"{kind} sysid {vehicle.sysid} counters {json.dumps(framer.counters(), sort_keys=True)}", flush=True)
+    print(f"{kind} sysid {vehicle.sysid} counters {json.dumps(_counters(distinct), sort_keys=True)}", flush=True)
     print(f"{kind} sysid {vehicle.sysid} stopped", flush=True)
     return 0
 
@@ -107,29 +136,13 @@ def serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _Pe
 # -- checkpoints (protocol/checkpoint.py): a killed vehicle restarts where it was ------------
 
 def vehicle_state(v) -> dict:
-    """Everything of a :class:`SimVehicle` that a restart must keep (position, arming, mission and
-    its progress, guided target, last lockstep step answered)."""
-    m = v.mission
-    return {"pos": v.pos, "armed": v.armed, "missions": {t: list(items) for t, items in m._missions.items()},
-            "current_seq": m.current_seq, "last_accepted": m._last_accepted,
-            "mission_running": v.mission_running, "mission_finished": v.mission_finished,
-            "mission_started": v._mission_started, "guided_target": v.guided_target,
-            "last_step": v.last_step, "ticks": v.ticks, "uploads": v.uploads, "intervals": dict(v._intervals)}
+    """:meth:`SimVehicle.state` (the name the checkpoint code used first)."""
+    return v.state()
 
 
 def restore_vehicle(v, st: dict, now: float) -> None:
-    """Put a freshly built :class:`SimVehicle` back in the state :func:`vehicle_state` saved."""
-    m = v.mission
-    v.pos, v.armed = tuple(st["pos"]), st["armed"]
-    m._missions = {t: list(items) for t, items in st["missions"].items()}
-    m.current_seq, m._last_accepted = st["current_seq"], st["last_accepted"]
-    v.mission_running, v.mission_finished = st["mission_running"], st["mission_finished"]
-    v._mission_started, v.guided_target = st["mission_started"], st["guided_target"]
-    v.last_step, v.ticks, v.uploads, v._intervals = st["last_step"], st["ticks"], st["uploads"], dict(st["intervals"])
-    if v.last_step is not None:
-        # A repeated FLYSEND_STEP(last_step) is answered with the same observation, rebuilt.
-        obs = [v.mission_current(), v.local_position(now), v.global_position(now)]
-        v._last_obs = obs + v._codec.to_mavlink(v.sense(v.last_step))
+    """:meth:`SimVehicle.restore` (the name the checkpoint code used first)."""
+    v.restore(st, now)
 
 
 class _Persist:
@@ -142,21 +155,22 @@ class _Persist:
         self.vehicle, self.checkpoint = vehicle, checkpoint
         self.announce: list = []
         if checkpoint.resume and (st := checkpoint.load()) is not None:
-            restore_vehicle(vehicle, st, time.monotonic())
+            vehicle.restore(st, time.monotonic())
             text = f"{VEHICLE_RESUMED_TEXT} at step {vehicle.last_step}"
             self.announce = [vehicle.d.MAVLink_statustext_message(6, text.encode("ascii"))]  # MAV_SEVERITY_INFO
             print(f"{vehicle.kind} sysid {vehicle.sysid} resumed from {checkpoint.path} "
                   f"(step {vehicle.last_step}, cell {vehicle.pos})", flush=True)
-        self.last = vehicle_state(vehicle)
+        self.last = vehicle.state()
 
-    def after_input(self, framer, companion_heard: bool) -> list[bytes]:
-        st = vehicle_state(self.vehicle)
+    def after_input(self, companion_heard: bool) -> list:
+        """Save the state if it changed; the messages to announce (once a companion has been heard)."""
+        st = self.vehicle.state()
         if st != self.last:
             self.checkpoint.save(st)
             self.last = st
         if not companion_heard:
             return []
-        out, self.announce = [framer.pack(m) for m in self.announce], []
+        out, self.announce = self.announce, []
         return out
 
 

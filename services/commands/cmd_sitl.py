@@ -28,10 +28,14 @@ def register(sub) -> None:
     p.add_argument("kind", choices=("uav", "ugv"), help="uav (the supporter's) or ugv (a seeker's)")
     add_scenario_args(p, framework=False)
     p.add_argument("--seeker", type=int, help="ugv: the seeker K whose UGV this is (1..r)")
-    p.add_argument("--link", action="append", required=True, metavar="URL",
-                   help="udpin:127.0.0.1:PORT or udpout:127.0.0.1:PORT (repeatable; port 0 = any free port)")
+    p.add_argument("--link", action="append", default=[], metavar="URL",
+                   help="the companion's link (the flysend services): udpin:127.0.0.1:PORT or udpout:127.0.0.1:PORT "
+                        "(repeatable; port 0 = any free port)")
     p.add_argument("--gcs", action="append", default=[], metavar="URL",
-                   help="an extra link for a ground station, e.g. udpout:127.0.0.1:14550")
+                   help="a ground station's link, e.g. udpout:127.0.0.1:14550 (repeatable): PX4's default streams, "
+                        "no flysend dialect messages")
+    p.add_argument("--gcs-dialect", action="store_true",
+                   help="also send the flysend dialect's own messages (ids 54000-54005) on the --gcs links")
     p.add_argument("--speedup", type=_positive, default=1.0, help="free-running: time factor (default 1)")
     p.add_argument("--rate", type=_positive, default=1.0, help="free-running: steps per second at speedup 1")
     p.add_argument("--lockstep", action="store_true", help="move only on FLYSEND_STEP ticks from the companion")
@@ -74,6 +78,8 @@ def build_vehicle(args: argparse.Namespace):
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
+    if not args.link and not args.gcs:
+        raise UserError("give a --gcs URL (a ground station) or a --link URL (a flysend service), or both")
     urls = list(args.link) + list(args.gcs)
     specs = [parse_udp_url(u, allow_any_interface=args.allow_any_interface) for u in urls]
     vehicle = build_vehicle(args)
@@ -81,7 +87,10 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     try:
         for s in specs:
             endpoints.append(UdpEndpoint(s, allow_any_interface=args.allow_any_interface))
-        return serve(vehicle, make_framer(vehicle, args.signing_key_file), endpoints, args.kind,
+        companion = make_framer(vehicle, args.signing_key_file) if args.link else None
+        framers = [companion] * len(args.link) + [
+            make_framer(vehicle, args.signing_key_file, gcs=True, dialect_out=args.gcs_dialect) for _ in args.gcs]
+        return serve(vehicle, framers, endpoints, args.kind,
                      vehicle_checkpoint(vehicle, "uav" if args.kind == "uav" else f"ugv{args.seeker}"))
     finally:
         for e in endpoints:
