@@ -200,7 +200,8 @@ def explained(before: tuple, after: tuple, handled: list, sysid: int) -> bool:
     if pos or last_step:
         ok &= "FLYSEND_STEP" in types or reboot
     if armed:
-        ok &= 400 in commands or reboot
+        # PX4: MISSION_START arms; a landed UAV disarms itself a few steps after touchdown.
+        ok &= bool(commands & {300, 400}) or reboot or "FLYSEND_STEP" in types
     if items:
         ok &= bool(types & {"MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL"}) or reboot
     if running or finished or cur:

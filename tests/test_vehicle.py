@@ -7,6 +7,7 @@ the test goes through :class:`VehicleFramer`.
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -82,7 +83,7 @@ def test_heartbeat_and_telemetry_frames(kind, mav_type, sysid):
     parser = mavcommon.MAVLink(None)
     msgs = [parser.parse_buffer(f)[0] for f in framer.poll(100.0)]
     hb = of_type(msgs, "HEARTBEAT")[0]
-    assert (hb.type, hb.autopilot, hb.get_srcSystem(), hb.get_srcComponent()) == (mav_type, 0, sysid, 1)
+    assert (hb.type, hb.autopilot, hb.get_srcSystem(), hb.get_srcComponent()) == (mav_type, 12, sysid, 1)  # PX4
     assert {"SYS_STATUS", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "MISSION_CURRENT"} <= {m.get_type() for m in msgs}
     lp = of_type(msgs, "LOCAL_POSITION_NED")[0]
     assert v.frame.local_ned_to_cell(lp.x, lp.y) == (3, 3)
@@ -106,7 +107,7 @@ def test_every_command_gets_exactly_one_ack(cmd, p):
     acks = of_type(out, "COMMAND_ACK")
     assert len(acks) == 1
     assert (acks[0].command, acks[0].target_system, acks[0].target_component) == (cmd, 255, 190)
-    known = {176, 224, 246, 300, 400, 510, 511, 512, 520}
+    known = {20, 21, 22, 176, 192, 224, 246, 300, 400, 510, 511, 512, 519, 520}
     assert acks[0].result in ((0, 1, 2, 3, 4) if cmd in known else (3,))
 
 
@@ -120,8 +121,10 @@ def test_request_message_and_message_intervals():
     v = make()
     out = command(v, 512, 148)
     assert of_type(out, "COMMAND_ACK")[0].result == 0 and of_type(out, "AUTOPILOT_VERSION")[0].uid == 1
-    home = of_type(command(v, 512, 242), "HOME_POSITION")[0]
-    assert (home.latitude, home.longitude, home.altitude) == (-339000000, 1512000000, 20000)
+    home = of_type(command(v, 512, 242), "HOME_POSITION")[0]  # PX4: home is where it stands (is armed)
+    assert (home.latitude, home.longitude, home.altitude) == (*v.frame.cell_to_global_int(3, 3), 20000)
+    origin = of_type(command(v, 512, 49), "GPS_GLOBAL_ORIGIN")[0]  # the local origin, --home
+    assert (origin.latitude, origin.longitude, origin.altitude) == (-339000000, 1512000000, 20000)
     assert of_type(command(v, 512, 4242), "COMMAND_ACK")[0].result == 2
     assert of_type(command(v, 520, 1), "AUTOPILOT_VERSION")
     assert of_type(command(v, 511, 33, 100_000), "COMMAND_ACK")[0].result == 0
@@ -137,9 +140,10 @@ def test_parameters_and_ftp_nak():
     v = make()
     vals = v.handle(gcs_msg(mavcommon.MAVLink_param_request_list_message(1, 1)), 0.0)
     assert [m.param_index for m in vals] == list(range(vals[0].param_count))
-    assert {m.param_id for m in vals} >= {"SYSID_THISMAV", "FLYSEND_N_SENSE"}
+    assert {m.param_id for m in vals} >= {"MAV_SYS_ID", "MAV_TYPE", "FLYSEND_N_SENSE"}
     one = v.handle(gcs_msg(mavcommon.MAVLink_param_request_read_message(1, 1, b"FLYSEND_N_SENSE", -1)), 0.0)
-    assert one[0].param_value == 3.0
+    # PX4's bytewise encoding: an INT32's bytes in the float.
+    assert one[0].param_type == 6 and struct.unpack("<i", struct.pack("<f", one[0].param_value))[0] == 3
     for opcode, reply, err in ((4, 129, 10), (3, 129, 10), (99, 129, 7), (1, 128, None)):
         payload = [0x34, 0x12, 5, opcode] + [0] * 247
         out = v.handle(gcs_msg(mavcommon.MAVLink_file_transfer_protocol_message(0, 1, 1, payload)), 0.0)[0]
@@ -182,6 +186,7 @@ def test_ugv_moves_follow_ground_move(data):
     start = (data.draw(st.integers(0, w - 1)), data.draw(st.integers(0, h - 1)))
     occ[start[1], start[0]] = 0
     v = make("ugv", occ, start)
+    command(v, 400, 1)  # a disarmed vehicle does not move
     world = World(occ.copy(), phi_obs=50)
     pos = start
     for k in range(1, 12):
@@ -223,9 +228,11 @@ def test_uav_flies_the_mission_one_cell_per_tick(data):
     cells = data.draw(st.lists(st.tuples(st.integers(0, 9), st.integers(0, 7)), min_size=1, max_size=6))
     frames = data.draw(st.lists(st.sampled_from([0, 1, 3, 5, 6]), min_size=len(cells), max_size=len(cells)))
     upload(v, [waypoint(v, c, f) for c, f in zip(cells, frames)])
-    assert of_type(command(v, 300, 0, len(cells) - 1), "COMMAND_ACK")[0].result == 1  # not armed
-    command(v, 400, 1)
+    assert of_type(command(v, 300, len(cells), len(cells) - 1), "COMMAND_ACK")[0].result == 2  # no such item
+    assert not v.armed
+    # PX4: MISSION_START switches to Mission and arms (Commander::handle_command).
     assert of_type(command(v, 300, 0, len(cells) - 1), "COMMAND_ACK")[0].result == 0
+    assert v.armed and v.mode == "MISSION"
     expected_ticks = sum(max(1, _chebyshev(a, b)) for a, b in zip([v.start] + cells, cells))
     pos, reached, k = v.start, [], 0
     while v.mission_running:
@@ -297,6 +304,7 @@ def test_free_running_motion_rate_uses_passed_in_time():
 
 def test_uav_position_target_flies_there_and_holds_and_do_set_mode_resumes():
     v = make("uav", start=(0, 0))
+    command(v, 400, 1)
     north, east, _ = v.frame.cell_to_local_ned(3, 1)
     out = v.handle(gcs_msg(mavcommon.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, 1, 0b110111111000, north, east, -10, 0, 0, 0, 0, 0, 0, 0, 0)), 0.0)
