@@ -93,7 +93,8 @@ def serve(vehicle, framers, endpoints: list[UdpEndpoint], kind: str, persist: _P
 
     def send_all(msgs, obs=()) -> None:
         for e, fr in links:
-            for f in fr.frames(list(msgs) + ([] if fr.gcs else list(obs))):
+            # A ground station gets the free-running steps' reports only with the dialect (--gcs-dialect).
+            for f in fr.frames(list(msgs) + (list(obs) if fr.dialect_out else [])):
                 e.send(f)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -108,8 +109,9 @@ def serve(vehicle, framers, endpoints: list[UdpEndpoint], kind: str, persist: _P
             for e, fr in links:
                 for f in fr.telemetry(now):
                     e.send(f)
+            wake = min(fr.streams.wake() for _, fr in links) - time.monotonic()
             try:
-                ready, _, _ = select.select(list(socks), [], [], tick)
+                ready, _, _ = select.select(list(socks), [], [], min(tick, max(0.0, wake)))
             except InterruptedError:
                 continue
             for fd in ready:
@@ -120,10 +122,12 @@ def serve(vehicle, framers, endpoints: list[UdpEndpoint], kind: str, persist: _P
                     # Saved before answering: what a companion has seen is in the checkpoint.
                     if persist is not None:
                         send_all(persist.after_input(bool(endpoints[0].peers)))
-                    broadcast = [m for m in replies if m.get_type() in BROADCAST_TYPES]
-                    send_all(broadcast)
-                    for f in fr.frames(m for m in replies if m.get_type() not in BROADCAST_TYPES):
-                        e.send_to(f, addr)
+                    for m in replies:  # in order: an ACK before the message it announces
+                        if m.get_type() in BROADCAST_TYPES:
+                            send_all([m])
+                        else:
+                            for f in fr.frames([m]):
+                                e.send_to(f, addr)
     finally:
         for s, h in old.items():
             signal.signal(s, h)

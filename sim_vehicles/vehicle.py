@@ -149,7 +149,6 @@ MSG_BATTERY_STATUS = 147
 MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
-MSG_PROTOCOL_VERSION = 300
 
 # Periodic telemetry on the companion link: message id -> default interval (s) of passed-in time.
 DEFAULT_INTERVALS = {
@@ -304,13 +303,20 @@ class Streams:
         iv = self.intervals.get(msgid, -1.0)
         return -1 if iv <= 0 else round(iv * 1e6)
 
+    def wake(self) -> float:
+        """When the next message is due (inf: none is streamed)."""
+        return min((self.next_due.get(i, -math.inf) for i, iv in self.intervals.items() if iv > 0),
+                   default=math.inf)
+
     def due(self, vehicle: SimVehicle, now: float) -> list[Any]:
         out = []
         for msgid, interval in self.intervals.items():
             if interval <= 0:
                 continue
-            if now >= self.next_due.get(msgid, -math.inf):
-                self.next_due[msgid] = now + interval
+            due = self.next_due.get(msgid, -math.inf)
+            if now >= due:
+                # On the schedule (the average rate is the interval's), never a burst after a gap.
+                self.next_due[msgid] = due + interval if due + interval > now else now + interval
                 m = vehicle.message(msgid, now)
                 if m is not None:
                     out.append(m)
@@ -678,9 +684,6 @@ class SimVehicle:
         return self.d.MAVLink_autopilot_version_message(caps, FIRMWARE_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                         0, 0, self.sysid)
 
-    def protocol_version(self) -> Any:
-        return self.d.MAVLink_protocol_version_message(200, 100, 200, [0] * 8, [0] * 8)
-
     def extended_sys_state(self) -> Any:
         if self.landed:
             landed = MAV_LANDED_STATE_ON_GROUND
@@ -725,7 +728,6 @@ class SimVehicle:
             MSG_HOME_POSITION: lambda: self.home_position(now),
             MSG_AUTOPILOT_VERSION: self.autopilot_version,
             MSG_EXTENDED_SYS_STATE: self.extended_sys_state,
-            MSG_PROTOCOL_VERSION: self.protocol_version,
         }
         b = builders.get(msgid)
         return None if b is None else b()
@@ -1134,8 +1136,6 @@ class SimVehicle:
             return ack(MAV_RESULT_DENIED) if m is None else ack(MAV_RESULT_ACCEPTED) + [m]
         if cmd == MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return ack(MAV_RESULT_ACCEPTED) + [self.autopilot_version()]
-        if cmd == MAV_CMD_REQUEST_PROTOCOL_VERSION:
-            return ack(MAV_RESULT_ACCEPTED) + [self.protocol_version()]
         # MESSAGE_INTERVAL's field ranges (the comparisons are also False for NaN).
         if cmd in (MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_GET_MESSAGE_INTERVAL) and not 0 <= p[0] <= 0xFFFF:
             return ack(MAV_RESULT_DENIED)
