@@ -45,7 +45,7 @@ def frame():
 
 def start_sitl(*extra: str) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "sitl", "uav", "--config", str(CONFIG),
-                             "--link", "udpin:127.0.0.1:0", *extra],
+                             "--gcs", "udpin:127.0.0.1:0", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
     ready, _, _ = select.select([proc.stdout], [], [], 30)
@@ -132,15 +132,19 @@ def test_scripted_gcs_connects_uploads_downloads_and_sees_every_item_reached(sit
         # QGroundControl's connect sequence.
         gcs.send(gcs.mav.heartbeat_encode(6, 8, 0, 0, 4, 3))  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
         hb = gcs.wait(lambda m: m.get_type() == "HEARTBEAT", what="HEARTBEAT")
-        assert (hb.type, hb.autopilot, hb.get_srcComponent()) == (2, 0, 1)  # quadrotor, generic, autopilot
+        assert (hb.type, hb.autopilot, hb.get_srcComponent()) == (2, 12, 1)  # quadrotor, PX4, autopilot
         assert gcs.command(512, 148) == 0  # REQUEST_MESSAGE AUTOPILOT_VERSION
         av = gcs.wait(lambda m: m.get_type() == "AUTOPILOT_VERSION", what="AUTOPILOT_VERSION")
         assert av.capabilities & 4 and av.capabilities & 8192  # MISSION_INT, MAVLINK2
         assert gcs.command(520, 1) == 0
         assert gcs.command(512, 242) == 0  # HOME_POSITION
         home = gcs.wait(lambda m: m.get_type() == "HOME_POSITION", what="HOME_POSITION")
-        assert (home.latitude, home.longitude) == (round(frame.home_lat_deg * 1e7), round(frame.home_lon_deg * 1e7))
-        assert gcs.command(511, 33, 100_000) == 0  # GLOBAL_POSITION_INT at 10 Hz
+        # PX4: home is where the vehicle stands (and is armed); the local origin (--home) is GPS_GLOBAL_ORIGIN.
+        assert frame.global_int_to_cell(home.latitude, home.longitude) == (7, 7)
+        assert gcs.command(512, 49) == 0
+        origin = gcs.wait(lambda m: m.get_type() == "GPS_GLOBAL_ORIGIN", what="GPS_GLOBAL_ORIGIN")
+        assert (origin.latitude, origin.longitude) == (round(frame.home_lat_deg * 1e7), round(frame.home_lon_deg * 1e7))
+        assert gcs.command(511, 33, 10_000) == 0  # GLOBAL_POSITION_INT at 100 Hz: every cell at 20 steps/s
         assert gcs.command(519) == 3       # REQUEST_PROTOCOL_VERSION: unsupported, but answered
         assert gcs.command(31010, 1, 2) == 3  # a user command nobody implements
         gcs.send(gcs.mav.param_request_list_encode(1, 1))
@@ -148,7 +152,7 @@ def test_scripted_gcs_connects_uploads_downloads_and_sees_every_item_reached(sit
         names = {first.param_id}
         for _ in range(first.param_count - 1):
             names.add(gcs.wait(lambda m: m.get_type() == "PARAM_VALUE", what="PARAM_VALUE").param_id)
-        assert len(names) == first.param_count and "SYSID_THISMAV" in names
+        assert len(names) == first.param_count and "MAV_SYS_ID" in names
         # MAVLink FTP (MAVProxy asks for @PARAM/param.pck first): a NAK, not silence.
         payload = [7, 0, 0, 4, 0, 0, 0, 0, 0, 0, 0, 0] + [0] * 239  # seq 7, OpenFileRO
         gcs.send(gcs.mav.file_transfer_protocol_encode(0, 1, 1, payload))
@@ -192,9 +196,11 @@ def test_scripted_gcs_connects_uploads_downloads_and_sees_every_item_reached(sit
             assert all(_same(getattr(a, f), getattr(b, f)) for f in FIELDS), (a, b)
         assert [b.current for b in got] == [1, 0, 0, 0, 0, 0]
 
-        assert gcs.command(300, 0, n - 1) == 1  # MISSION_START before arming: temporarily rejected
-        assert gcs.command(400, 1) == 0
+        assert gcs.command(300, n, n) == 2  # MISSION_START from an item it has not: denied
+        # PX4's MISSION_START switches to Mission and arms (src/modules/commander/Commander.cpp).
         assert gcs.command(300, 0, n - 1) == 0
+        hb = gcs.wait(lambda m: m.get_type() == "HEARTBEAT", what="HEARTBEAT")
+        assert hb.base_mode & 128 and hb.custom_mode == (4 << 16) | (4 << 24)  # armed, AUTO/MISSION
         reached, cells_seen = [], []
         deadline = time.monotonic() + 20
         for m in gcs.recv(5.0):

@@ -353,3 +353,120 @@ def test_bad_construction_is_refused():
     with pytest.raises(ValueError, match="kind"):
         make("boat", occ, (0, 0))
     assert math.isfinite(make("uav", occ, (0, 0)).frame.resolution_m)
+
+
+# -- PX4 modes, state, links ------------------------------------------------------------------
+
+
+def mode(v, main, sub, now=0.0):
+    """MAV_CMD_DO_SET_MODE(CUSTOM_MODE_ENABLED, main, sub) as pymavlink's set_mode_px4 sends it: the result."""
+    return of_type(command(v, 176, 1, main, sub, now=now), "COMMAND_ACK")[0].result
+
+
+def test_mission_mode_flies_hold_pauses_and_mission_resumes_where_it_was():
+    """PX4: Mission flies the mission, Hold stops where the vehicle is, Mission again resumes from the
+    current item (https://docs.px4.io/main/en/flight_modes_mc/mission.html); Mission with no mission is
+    refused; the mode is accepted disarmed and flown once armed."""
+    v = make("uav", start=(0, 0))
+    assert mode(v, 4, 4) == 1  # no mission: TEMPORARILY_REJECTED
+    upload(v, [waypoint(v, (3, 0)), waypoint(v, (3, 3))])
+    assert mode(v, 4, 4) == 0 and v.mode == "MISSION" and not v.mission_running  # disarmed
+    v.step(1, 1.0)
+    assert v.pos == (0, 0)
+    command(v, 400, 1)
+    v.step(2, 2.0)
+    v.step(3, 3.0)
+    assert v.pos == (2, 0) and v.heartbeat().custom_mode == (4 << 16) | (4 << 24)
+    assert mode(v, 4, 3) == 0 and v.mode == "LOITER"
+    assert v.mission_current().mission_state == 4  # PAUSED
+    v.step(4, 4.0)
+    assert v.pos == (2, 0)
+    assert mode(v, 4, 4) == 0
+    for k in range(5, 9):
+        v.step(k, float(k))
+    assert v.pos == (3, 3) and v.mission_finished
+
+
+def test_mode_refusals_are_said():
+    v = make("uav")
+    for main, sub, result in ((1, 0, 1), (3, 0, 1), (2, 0, 1), (5, 0, 1), (9, 0, 2), (4, 9, 2), (6, 0, 1)):
+        assert mode(v, main, sub) == result, (main, sub)
+    assert v.mode == "LOITER"
+    u = make("ugv")
+    assert mode(u, 4, 2) == 2 and mode(u, 4, 6) == 2  # a rover has no Takeoff or Land
+    assert of_type(command(u, 22), "COMMAND_ACK")[0].result == 3 and of_type(command(u, 21), "COMMAND_ACK")[0].result == 3
+    # SET_MODE (id 11) is DO_SET_MODE too, and acknowledged as such.
+    out = v.handle(gcs_msg(mavcommon.MAVLink_set_mode_message(1, 1, (4 << 16) | (5 << 24))), 0.0)
+    assert of_type(out, "COMMAND_ACK")[0].command == 176 and v.mode == "RTL"
+
+
+def test_takeoff_land_and_rtl_move_the_uav_vertically_at_px4_speeds():
+    v = make("uav", start=(2, 2), rate_hz=2.0)
+    command(v, 400, 1)
+    assert of_type(command(v, 22, 0, 0, 0, math.nan, math.nan, math.nan, v.frame.alt_amsl(0.0) + 3.0),
+                   "COMMAND_ACK")[0].result == 0
+    alts = [(v.step(k, float(k)), v.alt)[1] for k in range(1, 6)]
+    assert alts == [0.75, 1.5, 2.25, 3.0, 3.0] and v.mode == "LOITER"  # MPC_TKO_SPEED 1.5 m/s, 0.5 s a step
+    assert v.extended_sys_state().landed_state == 2
+    assert v.vel[2] == 0.0
+    assert of_type(command(v, 400, 0), "COMMAND_ACK")[0].result == 1  # not landed
+    command(v, 21)
+    k, alts = 6, []
+    while v.armed:
+        v.step(k, float(k))
+        alts.append(v.alt)
+        k += 1
+    # MPC_LAND_SPEED 0.7 m/s below MPC_LAND_ALT2, then disarmed COM_DISARM_LAND (2 s) after touchdown.
+    assert alts[:5] == pytest.approx([2.65, 2.3, 1.95, 1.6, 1.25]) and alts[-5:] == [0.0] * 5
+    assert v.mode == "LAND" and v.extended_sys_state().landed_state == 1
+
+
+def test_state_and_restore_keep_everything():
+    """SimVehicle.state() / restore(): a vehicle rebuilt from a pickled state is the same vehicle
+    (every attribute that changes in flight), and flies on identically."""
+    import pickle
+
+    def drive(v):
+        upload(v, [waypoint(v, (5, 5)), waypoint(v, (9, 7))])
+        command(v, 400, 1)
+        command(v, 22)
+        for k in range(1, 4):
+            v.step(k, float(k))
+        mode(v, 4, 4)
+        v.step(4, 4.0)
+        v.handle(gcs_msg(mavcommon.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 7.5, 9)), 4.0)
+
+    a = make("uav", start=(1, 1))
+    drive(a)
+    b = make("uav", start=(1, 1))
+    b.restore(pickle.loads(pickle.dumps(a.state())), 4.0)
+    assert b.state() == a.state()
+    skip = {"mission", "_codec", "streams", "link_streams", "world", "frame", "d", "refusals", "_params",
+            "_boot", "_last_obs"}
+    for name, value in vars(a).items():
+        if name not in skip:
+            assert getattr(b, name) == value, name
+    assert b.param("MIS_TAKEOFF_ALT") == 7.5 and b.battery_remaining() == a.battery_remaining() < 1.0
+    def same(msgs):  # a restarted process boots anew: its time since boot is its own
+        return [{f: x for f, x in m.to_dict().items() if f not in ("time_boot_ms", "time_usec")} for m in msgs]
+
+    for k in range(5, 12):
+        assert same(a.step(k, float(k))) == same(b.step(k, float(k)))
+    assert b.state() == a.state()
+
+
+def test_a_gcs_link_has_its_own_streams_and_no_dialect_messages():
+    v = make("uav", lockstep=True)
+    companion, gcs = VehicleFramer(v), VehicleFramer(v, gcs=True)
+    ask = mavcommon.MAVLink_command_long_message(1, 1, 511, 0, 24, 50_000, 0, 0, 0, 0, 0)
+    assert gcs.feed(ask.pack(GCS), 1.0)
+    assert gcs.streams.intervals[24] == 0.05 and 24 not in v.streams.intervals
+    tick = flysend.MAVLink_flysend_step_message(0, 0)
+    tick_frame = tick.pack(flysend.MAVLink(None, srcSystem=1, srcComponent=191))
+    parser = flysend.MAVLink(None)
+    ids = [parser.parse_buffer(f)[0].get_msgId() for f, _ in gcs.feed(tick_frame, 2.0)]
+    assert ids and not set(ids) & {54000, 54001, 54002, 54003, 54004, 54005}
+    ids = [parser.parse_buffer(f)[0].get_msgId() for f, _ in companion.feed(tick_frame, 2.0)]
+    assert 54002 in ids
+    assert 54002 in [parser.parse_buffer(f)[0].get_msgId()
+                     for f, _ in VehicleFramer(v, gcs=True, dialect_out=True).feed(tick_frame, 3.0)]
