@@ -149,6 +149,24 @@ class BudgetGate(Bus):
                     self._cells += count
                     self._per_period[self.period_of(step)][seeker] += count * self.b0
 
+    def state(self) -> dict:
+        """The gate's counters (refusals, wire bytes, frames, cells, bits per period and seeker), so a
+        restarted sender keeps metering the same periods (a picklable dict)."""
+        with self._lock:
+            return {"refused": self.refused, "wire": dict(self._wire_by_key), "frames": self._frames,
+                    "map_frames": self._map_frames, "cells": self._cells,
+                    "per_period": {p: dict(v) for p, v in self._per_period.items()}}
+
+    def restore(self, st: dict) -> None:
+        """Put the gate's counters back as :meth:`state` saved them."""
+        with self._lock:
+            self.refused, self._frames, self._map_frames, self._cells = (st["refused"], st["frames"],
+                                                                         st["map_frames"], st["cells"])
+            self._wire_by_key = defaultdict(int, st["wire"])
+            self._per_period = defaultdict(lambda: defaultdict(int))
+            for period, by_seeker in st["per_period"].items():
+                self._per_period[period].update(by_seeker)
+
     def stats(self) -> dict:
         """What went through the gate.
 

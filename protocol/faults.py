@@ -224,6 +224,22 @@ class FaultyBus(Bus):
                 "frames_duplicated": self.frames_duplicated, "frames_delayed": self.frames_delayed,
                 "frames_reordered": self.frames_reordered, "frames_held": len(self._held)}
 
+    _COUNTERS = ("frames_sent", "frames_lost", "frames_duplicated", "frames_delayed", "frames_reordered")
+
+    def state(self) -> dict:
+        """Everything a restarted radio needs to continue exactly: the step, each link's random
+        generator, the frames held back and the counters (a picklable dict)."""
+        with self._lock:
+            return {"step": self.step, "rngs": dict(self._rngs), "held": list(self._held), "order": self._order,
+                    "counters": {k: getattr(self, k) for k in self._COUNTERS}}
+
+    def restore(self, st: dict) -> None:
+        """Put the radio back in the :meth:`state` it had."""
+        with self._lock:
+            self.step, self._rngs, self._held, self._order = st["step"], dict(st["rngs"]), list(st["held"]), st["order"]
+            for k, v in st["counters"].items():
+                setattr(self, k, v)
+
     def subscribe(self, keyexpr: str | Sequence[str]) -> Subscription:
         return self.bus.subscribe(keyexpr)
 

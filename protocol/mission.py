@@ -279,6 +279,18 @@ class MissionServer:
 
     # -- state --------------------------------------------------------------
 
+    def state(self) -> dict:
+        """The stored missions, the current item and the last accepted upload (a picklable dict):
+        what a restarted vehicle needs to answer as before. A transfer in progress is not kept: the
+        peer's retries restart it, as after any lost link."""
+        return {"missions": {t: list(items) for t, items in self._missions.items()},
+                "current_seq": self.current_seq, "last_accepted": self._last_accepted}
+
+    def restore(self, st: dict) -> None:
+        """Put the server back in the :meth:`state` it had."""
+        self._missions = {t: list(items) for t, items in st["missions"].items()}
+        self.current_seq, self._last_accepted = st["current_seq"], st["last_accepted"]
+
     def items(self, mission_type: int = MISSION_TYPE_MISSION) -> list[MissionItem]:
         """A copy of the stored mission of ``mission_type``."""
         return [replace(it) for it in self._missions.get(mission_type, [])]

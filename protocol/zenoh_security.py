@@ -5,7 +5,7 @@ certificate (:mod:`protocol.certs`); the router checks each certificate
 against the test CA and matches the certificate's common name against the
 subjects of its ``access_control`` rules, derived here from
 :mod:`protocol.keys` and the publish/subscribe pattern of the services
-(``services/agents.py``):
+(``services/processes/agents.py``):
 
 =========  ==========================================  =============================================
 agent      may put                                     may subscribe to / receive
@@ -71,7 +71,7 @@ def _token(keyexpr: str) -> str:
 def agent_grants(run_id: str, seekers: int | Iterable[int]) -> dict[str, dict[str, list[str]]]:
     """Who may do what: certificate name -> ``{"put": […], "subscribe": […]}`` key expressions.
 
-    This mirrors what ``services/agents.py`` publishes and subscribes to
+    This mirrors what ``services/processes/agents.py`` publishes and subscribes to
     (tests/test_zenoh_security.py runs a whole lockstep run through the rules
     to catch drift). ``seekers``: their number (ids 1..n) or the ids themselves. ``put`` lists
     the keys the agent may publish; ``subscribe`` the key expressions it may

@@ -110,8 +110,7 @@ def vehicle_state(v) -> dict:
     """Everything of a :class:`SimVehicle` that a restart must keep (position, arming, mission and
     its progress, guided target, last lockstep step answered)."""
     m = v.mission
-    return {"pos": v.pos, "armed": v.armed, "missions": {t: list(items) for t, items in m._missions.items()},
-            "current_seq": m.current_seq, "last_accepted": m._last_accepted,
+    return {"pos": v.pos, "armed": v.armed, "mission": m.state(),
             "mission_running": v.mission_running, "mission_finished": v.mission_finished,
             "mission_started": v._mission_started, "guided_target": v.guided_target,
             "last_step": v.last_step, "ticks": v.ticks, "uploads": v.uploads, "intervals": dict(v._intervals)}
@@ -121,8 +120,7 @@ def restore_vehicle(v, st: dict, now: float) -> None:
     """Put a freshly built :class:`SimVehicle` back in the state :func:`vehicle_state` saved."""
     m = v.mission
     v.pos, v.armed = tuple(st["pos"]), st["armed"]
-    m._missions = {t: list(items) for t, items in st["missions"].items()}
-    m.current_seq, m._last_accepted = st["current_seq"], st["last_accepted"]
+    m.restore(st["mission"])
     v.mission_running, v.mission_finished = st["mission_running"], st["mission_finished"]
     v._mission_started, v.guided_target = st["mission_started"], st["guided_target"]
     v.last_step, v.ticks, v.uploads, v._intervals = st["last_step"], st["ticks"], st["uploads"], dict(st["intervals"])

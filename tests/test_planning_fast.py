@@ -1,6 +1,6 @@
 """The compiled seeker A* (and every other speed-up) changes no result.
 
-* ``plan_seeker`` (C, ``services/_astar.c``) returns the very path of
+* ``plan_seeker`` (C, ``services/core/_astar.c``) returns the very path of
   ``plan_seeker_reference`` (pure Python): hypothesis maps with unknown cells,
   obstacles, walled-in goals, 1 x N strips, lambda1 != 1, raw costs with
   inf/NaN/negatives, other dtypes; plus hand-checked cases.
@@ -123,7 +123,7 @@ from services.core.planning import plan_seeker, plan_seeker_reference, seeker_st
 
 
 def test_extension_is_built():
-    """``pip install -e .`` compiles services/_astar.c; without it every test below checks the fallback."""
+    """``pip install -e .`` compiles services/core/_astar.c; without it every test below checks the fallback."""
     assert planning._astar is not None, "services.core._astar missing: run pip install -e . (needs gcc)"
 
 

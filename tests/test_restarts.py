@@ -50,7 +50,7 @@ def _ppid(pid: int) -> int | None:
         return None
 
 
-# How each launched process is recognised in /proc (its argv, see services/launch_plan.py).
+# How each launched process is recognised in /proc (its argv, see services/processes/launch_plan.py).
 PATTERNS = {"clock": "service clock", "supporter": "service supporter", "uav": "sitl uav"}
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.messages import Cell, CellValue, MapCells, PathRequest, SensorPatch
-from services.allocation import allocate_bandwidth
+from services.core.allocation import allocate_bandwidth
 from services.core.exploration import ExplorationState, select_waypoints
 from services.core.params import Params
 from services.core.voi import informative_mask, region_of_interest, select_cells, transfer_map, value_of_information

@@ -27,7 +27,7 @@ from protocol.dialect import flysend
 from protocol.endpoints import AgentClock, ClockEndpoint, SeekerEndpoint, SupporterEndpoint, open_report
 from protocol.faults import FaultyBus, LinkPlan
 from protocol.ids import SUPPORTER_AGENT
-from protocol.messages import CellsAck, MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
+from protocol.messages import CellsAck, PathRequest, RunState, StepDone, StepStatus, StepTick
 from protocol.vehicle_link import VehicleLink, VehicleLinkError
 from protocol.checkpoint import VEHICLE_RESUMED_TEXT, Checkpoint
 from services.core.scenario import FRAMEWORKS, Scenario, Team, scenario_b0
@@ -104,22 +104,6 @@ def process_name(agent: int, *, vehicle: bool = False) -> str:
     if agent == SUPPORTER_AGENT:
         return "uav" if vehicle else "supporter"
     return f"ugv{agent}" if vehicle else f"seeker{agent}"
-
-
-_RADIO_COUNTERS = ("frames_sent", "frames_lost", "frames_duplicated", "frames_delayed", "frames_reordered")
-
-
-def _radio_state(radio: FaultyBus) -> dict:
-    with radio._lock:
-        return {"step": radio.step, "rngs": dict(radio._rngs), "held": list(radio._held), "order": radio._order,
-                "counters": {k: getattr(radio, k) for k in _RADIO_COUNTERS}}
-
-
-def _restore_radio(radio: FaultyBus, st: dict) -> None:
-    with radio._lock:
-        radio.step, radio._rngs, radio._held, radio._order = st["step"], dict(st["rngs"]), list(st["held"]), st["order"]
-        for k, v in st["counters"].items():
-            setattr(radio, k, v)
 
 
 
@@ -235,11 +219,11 @@ class _Service:
 
     def _common_state(self) -> dict:
         return {"last_done": self.last_done, "last_status": self.last_status, "observed": self.observed,
-                "radio": _radio_state(self.radio)}
+                "radio": self.radio.state()}
 
     def _restore_common(self, st: dict) -> None:
         self.last_done, self.last_status, self.observed = st["last_done"], st["last_status"], st["observed"]
-        _restore_radio(self.radio, st["radio"])
+        self.radio.restore(st["radio"])
 
     def _state(self) -> dict:
         raise NotImplementedError
@@ -512,26 +496,13 @@ class SupporterService(_Service):
                 pending.append((key, frame))
 
     def _state(self) -> dict:
-        g = self.ep.gate
-        with g._lock:
-            gate = {"refused": g.refused, "wire": dict(g._wire_by_key), "frames": g._frames,
-                    "map_frames": g._map_frames, "cells": g._cells,
-                    "per_period": {p: dict(v) for p, v in g._per_period.items()}}
         return {**self._common_state(), "supporter": self.supporter, "pending": self._pending,
-                "buffer": list(self._buffer), "gate": gate}
+                "buffer": list(self._buffer), "gate": self.ep.gate.state()}
 
     def _restore(self, st: dict) -> None:
-        from collections import defaultdict
-
         self._restore_common(st)
         self.supporter, self._pending, self._buffer = st["supporter"], st["pending"], list(st["buffer"])
-        g, gs = self.ep.gate, st["gate"]
-        with g._lock:
-            g.refused, g._frames, g._map_frames, g._cells = gs["refused"], gs["frames"], gs["map_frames"], gs["cells"]
-            g._wire_by_key = defaultdict(int, gs["wire"])
-            g._per_period = defaultdict(lambda: defaultdict(int))
-            for p, v in gs["per_period"].items():
-                g._per_period[p].update(v)
+        self.ep.gate.restore(st["gate"])
 
     def report(self) -> dict:
         sup = self.supporter
