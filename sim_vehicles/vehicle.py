@@ -470,8 +470,7 @@ class SimVehicle:
         and its progress, battery, parameters, the companion link's streams, the last lockstep step."""
         m = self.mission
         return {"pos": self.pos, "armed": self.armed, "mode": self.mode, "alt": self.alt, "home": self.home,
-                "missions": {t: list(items) for t, items in m._missions.items()},
-                "current_seq": m.current_seq, "last_accepted": m._last_accepted,
+                "mission": m.state(),
                 "mission_finished": self.mission_finished, "mission_blocked": self.mission_blocked,
                 "mission_started": self._mission_started, "guided_target": self.guided_target,
                 "setpoint_alt": self.setpoint_alt, "goto": self.goto, "takeoff_alt": self.takeoff_alt,
@@ -486,8 +485,7 @@ class SimVehicle:
         m = self.mission
         self.pos, self.armed = tuple(st["pos"]), st["armed"]
         self.mode, self.alt, self.home = st["mode"], st["alt"], tuple(st["home"])
-        m._missions = {t: list(items) for t, items in st["missions"].items()}
-        m.current_seq, m._last_accepted = st["current_seq"], st["last_accepted"]
+        m.restore(st["mission"])
         self.mission_finished, self.mission_blocked = st["mission_finished"], st["mission_blocked"]
         self._mission_started, self.guided_target = st["mission_started"], st["guided_target"]
         self.setpoint_alt, self.goto, self.takeoff_alt = st["setpoint_alt"], st["goto"], st["takeoff_alt"]
