@@ -1221,7 +1221,8 @@ class SimVehicle:
         # The companion's setpoints: Offboard mode (PX4 wants a setpoint stream first; here one setpoint
         # is held until another mode is chosen, since a lockstep companion sends one per step).
         z = float(msg.z)
-        self.setpoint_alt = -z if (math.isfinite(z) and z < 0 and not msg.type_mask & _IGNORE_Z) else None
+        # z is the altitude to hold (local NED: 0 = the ground); ignored (type_mask) or NaN: keep it.
+        self.setpoint_alt = max(0.0, -z) if (math.isfinite(z) and not msg.type_mask & _IGNORE_Z) else None
         self._enter("OFFBOARD")
         self.guided_target = None if target == self.pos else target
         return [self.position_target(now, target)]

@@ -519,9 +519,23 @@ class MavProxy:
         self.proc.stdin.flush()
         return self.expect(pattern, timeout, since)
 
+    def until(self, command: str, pattern: str, timeout: float = 20.0) -> re.Match:
+        """``command`` again every 2 s (its answer is asynchronous) until MAVProxy prints ``pattern``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return self.do(command, pattern, min(2.0, max(0.1, deadline - time.monotonic())))
+            except AssertionError:
+                if time.monotonic() >= deadline:
+                    raise
+
     def close(self) -> None:
         self.proc.terminate()
-        self.proc.wait(timeout=10)
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:  # its console thread may ignore SIGTERM
+            self.proc.kill()
+            self.proc.wait(timeout=5)
 
 
 def test_mavproxy_names_the_mode_reads_and_sets_parameters_and_commands_the_modes(sitls, tmp_path):
@@ -538,16 +552,22 @@ def test_mavproxy_names_the_mode_reads_and_sets_parameters_and_commands_the_mode
         mp.expect(r"Received (\d+) parameters")
         mp.do("param show MAV_SYS_ID", r"MAV_SYS_ID\s+1\b")
         mp.do("param show MAV_TYPE", r"MAV_TYPE\s+2\b")
-        mp.do("param set SIM_BAT_ENABLE 0", r"SIM_BAT_ENABLE")
-        mp.do("param show SIM_BAT_ENABLE", r"SIM_BAT_ENABLE\s+0\b")
-        mp.do("param set MIS_TAKEOFF_ALT 3.5", r"MIS_TAKEOFF_ALT")
-        mp.do("param show MIS_TAKEOFF_ALT", r"MIS_TAKEOFF_ALT\s+3\.5")
+        mp.do("param set SIM_BAT_ENABLE 0", r"LOITER>")
+        mp.until("param show SIM_BAT_ENABLE", r"SIM_BAT_ENABLE\s+0\b")
+        mp.do("param set MIS_TAKEOFF_ALT 3.5", r"LOITER>")
+        mp.until("param show MIS_TAKEOFF_ALT", r"MIS_TAKEOFF_ALT\s+3\.5")
         mp.do("long DO_SET_MODE 1 3 0", r"DO_SET_MODE: TEMPORARILY_REJECTED")  # POSCTL: no manual control
         mp.do("arm throttle", r"COMPONENT_ARM_DISARM: ACCEPTED")
-        mp.do("long DO_SET_MODE 1 4 2", r"Mode TAKEOFF")
-        mp.expect(r"Mode LOITER", since=len(mp.text) - 1)
-        mp.do("long DO_SET_MODE 1 4 5", r"Mode RTL")
-        mp.expect(r"DISARMED", timeout=30, since=len(mp.text) - 1)
+        since = len(mp.text)
+        mp.do("long DO_SET_MODE 1 4 2", r"DO_SET_MODE: ACCEPTED")
+        mp.expect(r"Mode TAKEOFF", since=since)
+        mp.expect(r"Takeoff complete", since=since)
+        mp.expect(r"Mode LOITER", since=mp.expect(r"Mode TAKEOFF", since=since).end())
+        since = len(mp.text)
+        mp.do("long DO_SET_MODE 1 4 5", r"DO_SET_MODE: ACCEPTED")
+        mp.expect(r"Mode RTL", since=since)
+        mp.expect(r"Disarmed by landing", timeout=30, since=since)
+        mp.expect(r"DISARMED", timeout=30, since=since)
     finally:
         mp.close()
 
@@ -579,7 +599,9 @@ def test_mavsdk_reads_px4_parameters_and_flies_takeoff_goto_return_and_land(sitl
     assert out["after_takeoff"] == ["HOLD", 5.0]
     mode, lat, lon, alt, max_speed, moving = out["after_goto"]
     assert mode == "HOLD" and frame.global_to_cell(lat, lon) == (x + 12, y + 9) and alt == pytest.approx(8.0)
-    assert max_speed > 0 and moving[0] > 0 and moving[1] > 0  # north-east, true velocities
+    # True velocities: one cell per step, 10 steps a second, diagonal first (north-east), then east.
+    v = frame.resolution_m * 10
+    assert max_speed == pytest.approx(v * math.sqrt(2), rel=1e-3) and moving[0] >= 0 and moving[1] > 0
     assert out["disarm_in_air"].startswith("ERROR")  # PX4 refuses to disarm in the air
     mode, lat, lon, alt, armed = out["after_rtl"]
     assert mode == "RETURN_TO_LAUNCH" and frame.global_to_cell(lat, lon) == (x, y) and alt == 0.0 and not armed
