@@ -87,6 +87,8 @@ MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_PROTOCOL_VERSION = 519
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_DO_REPOSITION_FLAGS_CHANGE_MODE = 1
+MAX_ALT_M = 10000.0
+"""The highest altitude above home a command may ask for (beyond: DENIED / refused; a mission item's is clamped)."""
 FORCE_DISARM_MAGIC = 21196
 """param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (PX4, ArduPilot)."""
 
@@ -551,7 +553,7 @@ class SimVehicle:
             rel = -z
         else:
             rel = z
-        return rel if rel > 0 else None
+        return min(rel, MAX_ALT_M) if rel > 0 else None
 
     def _clamped_cell(self, north: float, east: float) -> Cell:
         ox, oy = self.frame.origin_xy
@@ -1109,6 +1111,8 @@ class SimVehicle:
                 return ack(MAV_RESULT_UNSUPPORTED)
             _, _, alt, frame = self._xyz(msg)
             rel = self._rel_alt(alt, frame)
+            if rel is not None and not rel <= MAX_ALT_M:
+                return ack(MAV_RESULT_DENIED) + [self._text(MAV_SEVERITY_WARNING, "takeoff: altitude too high")]
             self.takeoff_alt = rel if rel is not None and rel > 0 else self.param("MIS_TAKEOFF_ALT")
             result, text = self._mode_change("TAKEOFF")
             return ack(result) + text + hb()
@@ -1173,8 +1177,8 @@ class SimVehicle:
             return ack(MAV_RESULT_DENIED) + [self._text(MAV_SEVERITY_WARNING,
                                                         f"reposition: no route to {self._user(cell)}")]
         rel = self._rel_alt(alt, frame) if self.kind == "uav" else None
-        if rel is not None and rel < 0:
-            return ack(MAV_RESULT_DENIED) + [self._text(MAV_SEVERITY_WARNING, "reposition: below home")]
+        if rel is not None and not 0 <= rel <= MAX_ALT_M:
+            return ack(MAV_RESULT_DENIED) + [self._text(MAV_SEVERITY_WARNING, "reposition: altitude out of range")]
         if rel is None and self.kind == "uav":
             rel = self._flight_alt()
         self._enter("LOITER")
@@ -1221,6 +1225,9 @@ class SimVehicle:
         # The companion's setpoints: Offboard mode (PX4 wants a setpoint stream first; here one setpoint
         # is held until another mode is chosen, since a lockstep companion sends one per step).
         z = float(msg.z)
+        if math.isfinite(z) and not msg.type_mask & _IGNORE_Z and not -MAX_ALT_M <= z <= MAX_ALT_M:
+            return [self._text(MAV_SEVERITY_WARNING, f"refused target altitude {-z:.0f} m"),
+                    self.position_target(now, self.pos)]
         # z is the altitude to hold (local NED: 0 = the ground); ignored (type_mask) or NaN: keep it.
         self.setpoint_alt = max(0.0, -z) if (math.isfinite(z) and not msg.type_mask & _IGNORE_Z) else None
         self._enter("OFFBOARD")

@@ -470,3 +470,22 @@ def test_a_gcs_link_has_its_own_streams_and_no_dialect_messages():
     assert 54002 in ids
     assert 54002 in [parser.parse_buffer(f)[0].get_msgId()
                      for f, _ in VehicleFramer(v, gcs=True, dialect_out=True).feed(tick_frame, 3.0)]
+
+
+@FAST
+@given(cmd=st.sampled_from([20, 21, 22, 176, 192, 300, 400]), z=st.floats(width=32), kind=st.sampled_from(["uav", "ugv"]),
+       p=st.lists(st.floats(width=32), min_size=4, max_size=4), x=st.integers(-2**31, 2**31 - 1))
+def test_hostile_commands_then_flight_never_break_the_telemetry(cmd, z, kind, p, x):
+    """Whatever a command asks (altitudes of 3e38, NaN, far positions), every message stays packable."""
+    v = make(kind, rate_hz=1e-3)  # 1000 s a step: any altitude asked for is reached
+    command(v, 400, 1)
+    upload(v, [MissionItem.waypoint(0, *v.frame.cell_to_global_int(5, 5), z if math.isfinite(z) else 10.0)])
+    v.handle(gcs_msg(mavcommon.MAVLink_command_int_message(v.sysid, 1, 6, cmd, 0, 0, *p, x, x, z)), 0.0)
+    v.handle(gcs_msg(mavcommon.MAVLink_command_long_message(v.sysid, 1, cmd, 0, *p, z, z, z)), 0.0)
+    v.handle(gcs_msg(mavcommon.MAVLink_set_position_target_local_ned_message(
+        0, v.sysid, 1, 1, 0b110111111000, 1.0, 1.0, z, 0, 0, 0, 0, 0, 0, 0, 0)), 0.0)
+    framer = VehicleFramer(v, gcs=True)
+    for k in range(1, 12):
+        v.step(k, float(k))
+        for msgid in (0, 1, 24, 30, 32, 33, 42, 49, 74, 141, 147, 148, 242, 245):
+            framer.pack(v.message(msgid, float(k)))
