@@ -1,8 +1,10 @@
 """``flysend sitl uav|ugv``: one simulated vehicle as a MAVLink 2 process on UDP.
 
-Software-in-the-loop in the sense of PX4/ArduPilot SITL: the vehicle speaks
-standard MAVLink 2 to its companion (the agent service) and to any ground
-station, on one or more ``udpin:``/``udpout:`` links; the flysend dialect adds
+Software-in-the-loop in the sense of PX4 SITL: the vehicle speaks standard
+MAVLink 2 to its companion (the agent service, ``--link``) and, as a PX4
+multicopter or rover, to any ground station (``--gcs``), on ``udpin:``/``udpout:``
+links, one :class:`sim_vehicles.vehicle.VehicleFramer` each (a ground station's
+with PX4's default streams and without the dialect); the flysend dialect adds
 the lockstep tick (FLYSEND_STEP) and the sensor output (FLYSEND_SENSOR_PATCH).
 It prints one line when it is ready (``uav sysid 1 ready on udpin:127.0.0.1:PORT``)
 and stops cleanly on SIGINT / SIGTERM.

@@ -9,6 +9,10 @@ clock: every call takes ``now`` (seconds, any monotonic origin) and returns
 pymavlink message objects of ``dialect``; :class:`VehicleFramer` turns bytes
 into those calls and the answers back into MAVLink 2 frames.
 
+To a ground station it is a PX4 multicopter (UAV) or PX4 rover (UGV): PX4's
+heartbeat, custom modes, commands, stream rates, parameter names and bytewise
+parameter encoding (docs/hil.md, "Ground stations", lists where it is not).
+
 Motion is one cell per step: the UAV 8-connected (``World.air_move``), the UGV
 4-connected (``World.ground_move``, which refuses obstacles). A step happens
 on each ``FLYSEND_STEP(k)`` (lockstep) or, free-running, ``rate_hz * speedup``
