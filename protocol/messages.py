@@ -34,6 +34,8 @@ class StepStatus(IntEnum):
     """Not a step's end: the agent was restarted from its checkpoint of the end of step ``step``."""
     VEHICLE_RESUMED = 5
     """Not a step's end: the agent's vehicle was restarted from its checkpoint (noticed in step ``step``)."""
+    READY = 6
+    """Not a step: the agent is subscribed and its consumers hear it; the clock starts on every agent's READY."""
 
 
 Cell = tuple[int, int]

@@ -14,9 +14,10 @@ the key (a subscription to several expressions counts once).
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import itertools
+import re
 import threading
 import uuid
 
@@ -48,6 +49,17 @@ def _close_open_buses() -> None:
 getattr(threading, "_register_atexit", lambda f: None)(_close_open_buses)
 
 
+_NAME_RE = re.compile(r"[A-Za-z0-9_]+\Z")
+_NAME_SEP = "-n-"
+"""A named bus's token ids are ``<name>-n-<random>-<seq>``; an unnamed one's ``<random>-<seq>``."""
+
+
+def token_owner(token_id: str) -> str | None:
+    """The bus name inside a subscription token id (None: an unnamed bus)."""
+    name, sep, _ = token_id.partition(_NAME_SEP)
+    return name if sep else None
+
+
 class ZenohOpenError(UserError):
     """The Zenoh session could not be opened (e.g. no router at the connect endpoint)."""
 
@@ -60,18 +72,29 @@ class ZenohBus(Bus):
     use it as a context manager so the session is closed.
     """
 
-    def __init__(self, endpoint: ZenohEndpoint | None = None, *, config: zenoh.Config | None = None):
+    def __init__(self, endpoint: ZenohEndpoint | None = None, *, config: zenoh.Config | None = None,
+                 name: str | None = None):
         self.endpoint = endpoint if endpoint is not None else ZenohEndpoint()
+        if name is not None and not _NAME_RE.match(name):
+            raise ValueError(f"bus name {name!r} must match [A-Za-z0-9_]+")
+        self.name = name
+        """Who holds this session (``clock``, ``supporter``, ``seekerK``): every subscription
+        token carries it, so :meth:`wait_for_subscribers` can wait for named consumers."""
         try:
             self._session = zenoh.open(config if config is not None else self.endpoint.to_config())
         except zenoh.ZError as exc:
-            raise ZenohOpenError(
-                f"cannot open Zenoh session ({self.endpoint.describe()}): {_one_line(exc)}"
-            ) from exc
+            reason = _one_line(exc)
+            e = self.endpoint
+            if e.connect_timeout_s is not None and "Unable to connect" in reason:
+                raise ZenohOpenError(
+                    f"cannot open Zenoh session ({e.describe()}): nothing answered at {', '.join(e.connect)} "
+                    f"within {e.connect_timeout_s:g} s (retried with backoff); is the router running?"
+                ) from exc
+            raise ZenohOpenError(f"cannot open Zenoh session ({e.describe()}): {reason}") from exc
         self._lock = threading.Lock()
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: dict[Subscription, list[tuple[object, object]]] = {}
-        self._token_base = uuid.uuid4().hex[:16]
+        self._token_base = (f"{name}{_NAME_SEP}" if name else "") + uuid.uuid4().hex[:16]
         self._token_seq = itertools.count()
         self._closed = False
         _OPEN.add(self)
@@ -168,14 +191,23 @@ class ZenohBus(Bus):
             except zenoh.ZError:
                 pass  # the session is already closed; nothing left to undeclare
 
-    def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
+    def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0, *,
+                             names: Mapping[str, int] | None = None) -> None:
         """Block until ``count`` subscriptions (in any process, this one included) match ``key``.
 
         ``count == 1`` uses only the publisher's matching status, so any Zenoh
         subscriber counts; larger counts also need that many flysend
-        subscription tokens. Raises :class:`~protocol.bus.BusTimeout`.
+        subscription tokens. ``names`` ({bus name: subscriptions}) instead waits
+        for the subscriptions of the named buses (see ``ZenohBus(name=...)``):
+        subscribers of other sessions — a foreign process listening on
+        ``flysend/**`` — neither count nor stand in for a missing one.
+        Raises :class:`~protocol.bus.BusTimeout`.
         """
-        if count <= 0:
+        if names is not None:
+            names = {n: int(c) for n, c in names.items() if int(c) > 0}
+            if not names:
+                return
+        elif count <= 0:
             return
         pub = self._publisher(key)
         cond = threading.Condition()
@@ -196,19 +228,34 @@ class ZenohBus(Bus):
                     tokens.discard(name)
                 cond.notify_all()
 
+        def seen() -> dict[str | None, int]:
+            out: dict[str | None, int] = {}
+            for tid in {keys.token_of(t) for t in tokens}:
+                owner = token_owner(tid)
+                out[owner] = out.get(owner, 0) + 1
+            return out
+
         def ready() -> bool:
-            return self._closed or (state["matching"] and (count == 1 or len({keys.token_of(t) for t in tokens}) >= count))
+            if self._closed:
+                return True
+            if not state["matching"]:
+                return False
+            if names is not None:
+                have = seen()
+                return all(have.get(n, 0) >= c for n, c in names.items())
+            return count == 1 or sum(seen().values()) >= count
 
         listener = pub.declare_matching_listener(on_matching)
         token_sub = None
         try:
-            if count > 1:
+            if count > 1 or names is not None:
                 token_sub = self._session.liveliness().declare_subscriber(
                     keys.subscription_token_query(key), on_token, history=True
                 )
             with cond:
                 state["matching"] = state["matching"] or pub.matching_status.matching
                 ok = cond.wait_for(ready, timeout)
+                have = seen()
         finally:
             listener.undeclare()
             if token_sub is not None:
@@ -216,9 +263,13 @@ class ZenohBus(Bus):
         if self._closed:
             raise BusClosed("wait_for_subscribers on a closed ZenohBus")
         if not ok:
+            if names is not None:
+                missing = ", ".join(f"{n}" + (f" x{c - have.get(n, 0)}" if c - have.get(n, 0) > 1 else "")
+                                    for n, c in names.items() if have.get(n, 0) < c)
+                raise BusTimeout(f"no subscription of {missing} on {key!r} after {timeout} s")
             raise BusTimeout(
                 f"fewer than {count} subscribers on {key!r} after {timeout} s "
-                f"(matching={state['matching']}, flysend subscriptions seen={len({keys.token_of(t) for t in tokens})})"
+                f"(matching={state['matching']}, flysend subscriptions seen={sum(have.values())})"
             )
 
     def close(self) -> None:

@@ -34,6 +34,12 @@ from protocol.errors import ConfigError
 
 MODES = ("peer", "client", "router")
 DEFAULT_ROUTER_PORT = 7447
+DEFAULT_CONNECT_TIMEOUT_S = 30.0
+"""How long a process that connects (client, or peer with ``--zenoh-connect``) keeps retrying
+before it gives up: long enough for a router or a listening peer that starts after it (a
+container scheduled first, a process started in parallel), short enough to fail clearly."""
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+"""Zenoh's connection retry while :data:`DEFAULT_CONNECT_TIMEOUT_S` runs: 50 ms, 100 ms, ... 500 ms."""
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
 _ANY_HOSTS = {"0.0.0.0", "[::]", "::", "*", ""}
 _HOSTPORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]*\]|[^:\[\]/]*):(?P<port>\d+)\Z")
@@ -103,6 +109,12 @@ class ZenohEndpoint:
     otherwise): only ``tls/`` endpoints are then accepted, and the defaults
     become ``tls/127.0.0.1:7447``. ``acl_file`` (a router only) holds the
     access-control rules (``python -m protocol.zenoh_security acl``).
+
+    ``connect_timeout_s``: keep retrying ``connect`` with backoff
+    (:data:`CONNECT_RETRY`) for this long, then fail (:class:`protocol.zenoh_bus.ZenohOpenError`,
+    one line naming the endpoints). None (the library default): Zenoh's own behaviour, a
+    client fails at once. Every command line defaults to :data:`DEFAULT_CONNECT_TIMEOUT_S`,
+    so a process started before its router or listening peer waits for it.
     """
 
     mode: str = "peer"
@@ -114,6 +126,7 @@ class ZenohEndpoint:
     tls_dir: str | None = None
     tls_name: str | None = None
     acl_file: str | None = None
+    connect_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -149,6 +162,16 @@ class ZenohEndpoint:
             raise ConfigError("--zenoh-tls-name needs --zenoh-tls-dir (where the certificates are)")
         if self.acl_file is not None and self.mode != "router":
             raise ConfigError("--zenoh-acl: access-control rules are enforced by the router; use --zenoh-mode router")
+        if self.connect_timeout_s is not None:
+            try:
+                timeout = float(self.connect_timeout_s)
+            except (TypeError, ValueError):
+                raise ConfigError(f"--zenoh-connect-timeout-s {self.connect_timeout_s!r}: "
+                                  "expected a number of seconds") from None
+            if not 0 < timeout < float("inf"):
+                raise ConfigError(f"--zenoh-connect-timeout-s {self.connect_timeout_s!r}: "
+                                  "must be a positive finite number")
+            object.__setattr__(self, "connect_timeout_s", timeout)
         object.__setattr__(self, "listen", listen)
         object.__setattr__(self, "connect", connect)
         object.__setattr__(self, "gossip", bool(self.gossip))
@@ -199,6 +222,13 @@ class ZenohEndpoint:
             "listen/endpoints": list(self.listen),
             "connect/endpoints": list(self.connect),
         }
+        if self.connect and self.connect_timeout_s is not None:
+            # Retry with backoff until connected, for at most connect_timeout_s; then zenoh.open
+            # fails (ZenohBus turns that into one line naming the endpoints). Without this a
+            # client gives up at once and a peer opens alone and stays alone.
+            items["connect/timeout_ms"] = int(round(self.connect_timeout_s * 1000))
+            items["connect/exit_on_failure"] = True
+            items["connect/retry"] = dict(CONNECT_RETRY)
         if self.tls_dir is not None or self.acl_file is not None:
             from protocol import zenoh_security
 
@@ -249,6 +279,9 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str = "peer
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-connect-timeout-s", type=float, default=DEFAULT_CONNECT_TIMEOUT_S, metavar="S",
+                   help="keep retrying --zenoh-connect (with backoff) for S seconds before failing "
+                        "(default %(default)g)")
     g.add_argument("--zenoh-gossip", action="store_true",
                    help="let peers discover each other through the peers they connect to")
     g.add_argument("--zenoh-allow-all-interfaces", action="store_true",
@@ -283,4 +316,5 @@ def endpoint_from_args(ns: argparse.Namespace, *, tls_name: str | None = None) -
         tls_dir=tls_dir,
         tls_name=name,
         acl_file=getattr(ns, "zenoh_acl", None),
+        connect_timeout_s=getattr(ns, "zenoh_connect_timeout_s", None),
     )

@@ -13,6 +13,7 @@ from protocol import keys
 from protocol.errors import ConfigError, UserError
 from protocol.zenoh_bus import ZenohBus, ZenohOpenError
 from protocol.zenoh_config import (
+    DEFAULT_CONNECT_TIMEOUT_S,
     ZenohEndpoint,
     add_zenoh_args,
     endpoint_from_args,
@@ -83,12 +84,15 @@ def test_bad_endpoints_are_config_errors_naming_the_flag(kw, match):
 def test_flags_round_trip():
     p = argparse.ArgumentParser()
     add_zenoh_args(p)
-    assert endpoint_from_args(p.parse_args([])) == ZenohEndpoint()
+    # every command line retries its connections for DEFAULT_CONNECT_TIMEOUT_S (the library: Zenoh's own default)
+    assert endpoint_from_args(p.parse_args([])) == ZenohEndpoint(connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
+    assert endpoint_from_args(p.parse_args(["--zenoh-connect-timeout-s", "2.5"])).connect_timeout_s == 2.5
     ns = p.parse_args(["--zenoh-mode", "peer", "--zenoh-listen", "tcp/127.0.0.1:7001",
                        "--zenoh-connect", "tcp/127.0.0.1:7002", "--zenoh-connect", "tcp/127.0.0.1:7003",
                        "--zenoh-gossip"])
     assert endpoint_from_args(ns) == ZenohEndpoint(
-        listen=("tcp/127.0.0.1:7001",), connect=("tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"), gossip=True)
+        listen=("tcp/127.0.0.1:7001",), connect=("tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"), gossip=True,
+        connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
     ns = p.parse_args(["--zenoh-mode", "router", "--zenoh-listen", "tcp/0.0.0.0:7447"])
     with pytest.raises(ConfigError):
         endpoint_from_args(ns)
@@ -122,6 +126,60 @@ def test_a_client_without_a_router_is_a_user_error():
     with pytest.raises(ZenohOpenError, match="cannot open Zenoh session") as info:
         ZenohBus(ZenohEndpoint.client(free_tcp_port()))
     assert isinstance(info.value, UserError)
+
+
+def test_a_client_started_before_its_router_connects_once_the_router_is_up(run_id):
+    """docker-compose starts containers in any order: a client retries with backoff until the router listens."""
+    import threading
+
+    port = free_tcp_port()
+    # Stand in for "no router yet" with a plain socket that takes the client's first attempt and drops it:
+    # proof that the client was already trying before the router existed (no sleeps).
+    stand_in = socket.create_server(("127.0.0.1", port))
+    got: dict = {}
+
+    def client() -> None:
+        try:
+            got["bus"] = ZenohBus(ZenohEndpoint.client(port, connect_timeout_s=20))
+        except Exception as exc:  # reported below
+            got["error"] = exc
+
+    t = threading.Thread(target=client)
+    t.start()
+    stand_in.settimeout(20)
+    conn, _ = stand_in.accept()
+    conn.close()
+    stand_in.close()
+    with ZenohBus(ZenohEndpoint.router(port)) as router:
+        t.join(30)
+        assert not t.is_alive() and "error" not in got, got
+        with got["bus"] as c:
+            sub = router.subscribe(keys.all_keys(run_id))
+            c.wait_for_subscribers(keys.tick_key(run_id), 1, 10)
+            c.publish(keys.tick_key(run_id), b"late")
+            assert sub.get(10) == (keys.tick_key(run_id), b"late")
+
+
+def test_a_client_gives_up_after_its_connect_timeout_with_one_line():
+    port = free_tcp_port()
+    with pytest.raises(ZenohOpenError) as info:
+        ZenohBus(ZenohEndpoint.client(port, connect_timeout_s=0.3))
+    msg = str(info.value)
+    assert "\n" not in msg and f"tcp/127.0.0.1:{port}" in msg and "within 0.3 s" in msg, msg
+    for bad in (0, -1, float("inf"), "soon"):
+        with pytest.raises(ConfigError, match="--zenoh-connect-timeout-s"):
+            ZenohEndpoint.client(port, connect_timeout_s=bad)
+
+
+def test_a_service_without_its_router_exits_with_one_line_after_the_timeout(tmp_path):
+    port = free_tcp_port()
+    done = subprocess.run([sys.executable, "-m", "services.commands.cli", "service", "clock",
+                           "--config", "configs/terrain32.yaml", "--framework", "milp1", "--out", str(tmp_path),
+                           "--zenoh-mode", "client", "--zenoh-connect", f"tcp/127.0.0.1:{port}",
+                           "--zenoh-connect-timeout-s", "0.3"], capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0
+    assert done.stderr.count("\n") == 1 and "within 0.3 s" in done.stderr and "Traceback" not in done.stderr, \
+        done.stderr
 
 
 def test_a_listening_peer_listens_on_loopback_only(run_id):

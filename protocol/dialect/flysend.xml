@@ -41,6 +41,9 @@
       <entry name="FLYSEND_STEP_STATUS_VEHICLE_RESUMED" value="5">
         <description>Not the end of a step: the agent's vehicle process was restarted and resumed from its checkpoint (noticed during step STEP); for the record only.</description>
       </entry>
+      <entry name="FLYSEND_STEP_STATUS_READY" value="6">
+        <description>Not a step: the agent's process has subscribed to all of its inputs and its outputs reach their consumers; the clock ticks step 0 once every agent it expects has said so (STEP is 0).</description>
+      </entry>
     </enum>
   </enums>
   <messages>

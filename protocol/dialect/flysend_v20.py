@@ -385,8 +385,10 @@ FLYSEND_STEP_STATUS_RESUMED = 4
 enums["FLYSEND_STEP_STATUS"][4] = EnumEntry("FLYSEND_STEP_STATUS_RESUMED", """Not the end of a step: the agent's process was restarted and resumed from its checkpoint of the end of step STEP; the clock re-publishes the current tick, the peers re-send what it may have missed.""")
 FLYSEND_STEP_STATUS_VEHICLE_RESUMED = 5
 enums["FLYSEND_STEP_STATUS"][5] = EnumEntry("FLYSEND_STEP_STATUS_VEHICLE_RESUMED", """Not the end of a step: the agent's vehicle process was restarted and resumed from its checkpoint (noticed during step STEP); for the record only.""")
-FLYSEND_STEP_STATUS_ENUM_END = 6
-enums["FLYSEND_STEP_STATUS"][6] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
+FLYSEND_STEP_STATUS_READY = 6
+enums["FLYSEND_STEP_STATUS"][6] = EnumEntry("FLYSEND_STEP_STATUS_READY", """Not a step: the agent's process has subscribed to all of its inputs and its outputs reach their consumers; the clock ticks step 0 once every agent it expects has said so (STEP is 0).""")
+FLYSEND_STEP_STATUS_ENUM_END = 7
+enums["FLYSEND_STEP_STATUS"][7] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()

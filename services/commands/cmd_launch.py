@@ -38,7 +38,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
              for s in plan(args, topology="local")]
     with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
-                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"}) as sup:
+                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"},
+                    parallel=True) as sup:
         rc = sup.wait()
     result = out / "result.json"
     if rc == 0 and result.exists():

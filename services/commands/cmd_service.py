@@ -30,12 +30,13 @@ def _spec(args: argparse.Namespace):
     return RunSpec(sc, args.framework, budget, team, args.trial, run_id)
 
 
-def _bus(args: argparse.Namespace):
+def _bus(args: argparse.Namespace, name: str):
+    """This process's Zenoh session, named ``name`` (its subscriptions count as that agent's)."""
     from protocol.zenoh_bus import ZenohBus, ZenohOpenError
     from protocol.zenoh_config import endpoint_from_args
 
     try:
-        return ZenohBus(endpoint_from_args(args))
+        return ZenohBus(endpoint_from_args(args), name=name)
     except ZenohOpenError as exc:
         raise UserError(str(exc)) from None
 
@@ -101,15 +102,16 @@ def _install_signal_handlers() -> None:
 
 
 def cmd_clock(args: argparse.Namespace) -> int:
-    from services.processes.agents import ClockService, ServiceError
+    from services.processes.agents import CLOCK_NAME, ClockService, ServiceError
 
     _install_signal_handlers()
     spec = _spec(args)
-    with _bus(args) as bus:
+    with _bus(args, CLOCK_NAME) as bus:
         import time
 
         clock = ClockService(spec, bus, Path(args.out), timeout_s=args.timeout_s, wire_log=not args.no_wire_log,
-                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep)
+                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep,
+                             wall=time.perf_counter)
         print(f"clock ready: run {spec.run_id}, {len(spec.agents)} agent(s)", flush=True)
         try:
             res = clock.run()
@@ -125,7 +127,7 @@ def cmd_clock(args: argparse.Namespace) -> int:
 
 def _run_agent(args: argparse.Namespace, agent: int) -> int:
     from protocol.vehicle_link import VehicleLinkError
-    from services.processes.agents import SeekerService, ServiceError, SupporterService
+    from services.processes.agents import SeekerService, ServiceError, SupporterService, process_name
 
     _install_signal_handlers()
     spec = _spec(args)
@@ -133,7 +135,7 @@ def _run_agent(args: argparse.Namespace, agent: int) -> int:
         raise UserError(f"--seeker: the team has {len(spec.team.seekers)} seekers, not {agent}")
     if agent == 0 and spec.policy == "none":
         raise UserError("the UI framework communicates nothing: it runs no supporter")
-    with _bus(args) as bus, _link(args, spec, agent, _vehicle_tap(bus, spec.run_id, agent)) as link:
+    with _bus(args, process_name(agent)) as bus, _link(args, spec, agent, _vehicle_tap(bus, spec.run_id, agent)) as link:
         try:
             link.connect(args.timeout_s)
         except VehicleLinkError as exc:

@@ -35,7 +35,7 @@ from services.core.seeker import Seeker
 from services.core.simulator import RunResult, SeekerResult
 from services.core.supporter import Supporter
 
-UAV_LOOKAHEAD = 64
+UAV_LOOKAHEAD = 16
 """Cells of the supporter's upcoming path loaded into the UAV's mission at once."""
 
 
@@ -98,6 +98,22 @@ def _unpack(s: str, dtype, shape) -> np.ndarray:
 
 _FROM_ENV = object()
 
+CLOCK_NAME = "clock"
+"""The clock's bus name (its step-report subscription and its recorder's tap)."""
+
+
+def wait_for_named(bus: Bus, key: str, names: dict[str, int], timeout: float) -> None:
+    """Wait until ``key`` reaches the named subscribers ({bus name: subscriptions}).
+
+    On a named Zenoh bus (``flysend launch`` and compose name every session) only the
+    named sessions' subscriptions count, so a foreign subscriber on ``flysend/**`` cannot
+    stand in for a missing consumer; elsewhere (MemoryBus, unnamed buses in tests) the
+    total is counted."""
+    if getattr(bus, "name", None) is not None:
+        bus.wait_for_subscribers(key, timeout=timeout, names=names)
+    else:
+        bus.wait_for_subscribers(key, sum(names.values()), timeout)
+
 
 def process_name(agent: int, *, vehicle: bool = False) -> str:
     """The launch plan's name of an agent's service (``supporter``, ``seekerK``) or vehicle (``uav``, ``ugvK``)."""
@@ -148,21 +164,22 @@ class _Service:
         """The last step reported done (OK, ARRIVED or FAILED)."""
         self.last_status: StepStatus | None = None
         self.observed = -1
-        self.want: dict[str, int] = {}
+        self.want: dict[str, dict[str, int]] = {}
+        """Output key -> its consumers ({bus name: subscriptions}), waited for before the first publish."""
         self.checkpoint_s = 0.0
         """Wall time spent writing checkpoints (the overhead they add to a run)."""
         # One queue for every input, the tick included: once the clock sees
         # every agent's inbox on the tick key, no agent can miss a frame.
         self.inbox = bus.subscribe(inputs + [keys.tick_key(spec.run_id)])
 
-    def _wait_consumers(self, counts: dict[str, int]) -> None:
+    def _wait_consumers(self, want: dict[str, dict[str, int]]) -> None:
         """Before the first publish: wait until each output key reaches its consumers' inboxes."""
-        for key, count in counts.items():
+        for key, names in want.items():
             try:
-                self.bus.wait_for_subscribers(key, count, self.timeout_s)
-            except BusTimeout:
-                raise ServiceError(f"agent {self.agent}: fewer than {count} subscribers on {key} "
-                                   f"after {self.timeout_s} s") from None
+                wait_for_named(self.bus, key, names, self.timeout_s)
+            except BusTimeout as exc:
+                raise ServiceError(f"agent {self.agent}: {key} does not reach its consumers "
+                                   f"({', '.join(sorted(names))}) after {self.timeout_s:g} s: {exc}") from None
 
     def _next(self):
         try:
@@ -226,12 +243,16 @@ class _Service:
         return True
 
     def _start(self) -> None:
+        """Subscribed (in ``__init__``); once every output reaches its consumers, say READY to the
+        clock — or RESUMED after a restart. The clock ticks step 0 on every agent's READY."""
         resumed = self._resume()
         self._wait_consumers(self.want)
         if resumed:
             print(f"{process_name(self.agent)}: resumed from {self.checkpoint.path} "
                   f"(end of step {self.last_done})", flush=True)
             self.clock.done(max(self.last_done, 0), StepStatus.RESUMED)
+        else:
+            self.clock.done(0, StepStatus.READY)
 
     def _common_state(self) -> dict:
         return {"last_done": self.last_done, "last_status": self.last_status, "observed": self.observed,
@@ -271,10 +292,11 @@ class SeekerService(_Service):
         talks = spec.policy != "none"
         # Consumers: the supporter's inbox and the recorder; the clock, the
         # recorder (and the supporter) for our step reports.
-        self.want = {self.clock.done_key: 3 if talks else 2}
+        sup = {process_name(SUPPORTER_AGENT): 1} if talks else {}
+        self.want = {self.clock.done_key: {CLOCK_NAME: 2, **sup}}
         if talks:
-            self.want[self.ep.request_key] = 2
-            self.want[self.ep.ack_key] = 2
+            self.want[self.ep.request_key] = {CLOCK_NAME: 1, **sup}
+            self.want[self.ep.ack_key] = {CLOCK_NAME: 1, **sup}
 
     def _receive_until_supporter_done(self, step: int) -> None:
         """Merge every map-cell message that arrives until the supporter reports step ``step`` done.
@@ -416,9 +438,11 @@ class SupporterService(_Service):
         self._pending: tuple[int, int] | None = None
         self._buffer: list[tuple[str, bytes]] = []
         self._resync = False
-        self.want = {keys.cells_key(spec.run_id, sid): 2 for sid in spec.seeker_ids}
+        self.want = {keys.cells_key(spec.run_id, sid): {CLOCK_NAME: 1, process_name(sid): 1}
+                     for sid in spec.seeker_ids}
         # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
-        self.want[self.clock.done_key] = 3 + len(spec.seeker_ids)
+        self.want[self.clock.done_key] = {CLOCK_NAME: 2, process_name(SUPPORTER_AGENT): 1,
+                                          **{process_name(sid): 1 for sid in spec.seeker_ids}}
 
     def run(self) -> dict:
         self._start()
@@ -552,14 +576,23 @@ class ClockService:
 
     def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
                  wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None,
-                 log=None, progress_every: int = 10) -> None:
+                 log=None, progress_every: int = 10, ready_timeout_s: float | None = None,
+                 wall=None) -> None:
         """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
         free-running for hardware in the loop — tick k is due one period after tick
         k - 1's due time on the wall clock ``now`` (passed in); a step that overruns its
         period is counted and the schedule slips. Jitter = |tick time - due time|.
 
         ``log(line)`` gets one line per restart learnt of and ``step K recorded``
-        every ``progress_every`` steps (0: never); default: print to stdout."""
+        every ``progress_every`` steps (0: never); default: print to stdout.
+
+        Start: the clock ticks step 0 once every agent of the run said READY (or RESUMED) on its
+        step-report key — by identity, the key's agent and the message's agent agreeing, and signed
+        when signing is on; anything else on the bus does not count. ``ready_timeout_s`` (default
+        ``timeout_s``) bounds that wait: then one line naming the missing agents.
+
+        ``wall`` (a ``time.perf_counter``-like clock, passed in): result.json's ``wall_s`` is the
+        lockstep's wall time from tick 0 to the last report, ``extra["ready_s"]`` the wait for READY."""
         self._log = log if log is not None else (lambda line: print(line, flush=True))
         self.progress_every = progress_every
         self.restarts: list[dict] = []
@@ -573,6 +606,10 @@ class ClockService:
         self.bus = bus
         self.out = Path(out_dir) if out_dir is not None else None
         self.timeout_s = timeout_s
+        self.ready_timeout_s = timeout_s if ready_timeout_s is None else ready_timeout_s
+        self._wall = wall
+        self.wall_s: float | None = None
+        self.ready_s: float | None = None
         self.ep = ClockEndpoint(bus, spec.run_id, spec.cell_codec(), spec.map_size, signing=signing)
         self.tap = bus.subscribe(keys.all_keys(spec.run_id))
         self.writer = None
@@ -630,9 +667,9 @@ class ClockService:
         spec = self.spec
         agents = spec.agents
         seekers = set(spec.seeker_ids)
-        # Every agent subscribes to ticks last, so once all of them (and our
-        # recorder) match the tick key, every input of every agent is declared.
-        self.bus.wait_for_subscribers(self.ep.tick_key, len(agents) + 1, self.timeout_s)
+        w0 = self._wall() if self._wall else None
+        self._wait_ready(agents)
+        w1 = self._wall() if self._wall else None
         max_steps = spec.sc.max_steps
         step = 0
         t0 = self._now() if self.rate_hz else 0.0
@@ -666,12 +703,40 @@ class ClockService:
         finally:
             if self.writer is not None:
                 self.writer.close()
+        if self._wall:
+            self.ready_s, self.wall_s = round(w1 - w0, 4), round(self._wall() - w1, 4)
         res = self.result(reports, step)
         if self.out is not None:
             from services.runtime.runs import write_result
 
             write_result(res, self.out)
         return res
+
+    def _wait_ready(self, agents: list[int]) -> None:
+        """Until every agent said READY (or RESUMED: restarted before the run began); see ``__init__``."""
+        import time
+
+        deadline = time.monotonic() + self.ready_timeout_s
+        ready: set[int] = set()
+        while set(agents) - ready:
+            left = deadline - time.monotonic()
+            try:
+                if left <= 0:
+                    raise BusTimeout
+                d = self._next_done(left)
+            except BusTimeout:
+                missing = ", ".join(process_name(a) for a in sorted(set(agents) - ready))
+                raise ServiceError(f"clock: no READY from {missing} within {self.ready_timeout_s:g} s "
+                                   f"(not started, or not on this bus?)") from None
+            if d.agent in agents and d.status in (StepStatus.READY, StepStatus.RESUMED):
+                ready.add(d.agent)
+        # Each READY left its agent after that agent's subscriptions (the tick included) on the
+        # same session; on a named bus also see each agent's inbox on the tick key.
+        names = {CLOCK_NAME: 1, **{process_name(a): 1 for a in agents}}
+        try:
+            wait_for_named(self.bus, self.ep.tick_key, names, self.ready_timeout_s)
+        except BusTimeout as exc:
+            raise ServiceError(f"clock: the tick does not reach every agent: {exc}") from None
 
     def _wait_done(self, step: int, agents: list[int]) -> set[int]:
         """Every agent's StepDone(step); returns the seekers that are out (ARRIVED or FAILED)."""
@@ -700,9 +765,13 @@ class ClockService:
         if vehicle:
             return
         try:
-            self.bus.wait_for_subscribers(self.ep.tick_key, inboxes, self.timeout_s)
+            if getattr(self.bus, "name", None) is not None:
+                # RESUMED left after its new inbox was declared; see that inbox (by name) on the tick key.
+                wait_for_named(self.bus, self.ep.tick_key, {name: 1}, self.timeout_s)
+            else:
+                self.bus.wait_for_subscribers(self.ep.tick_key, inboxes, self.timeout_s)
         except BusTimeout:
-            raise ServiceError(f"clock: {name} resumed but fewer than {inboxes} inboxes hear the tick "
+            raise ServiceError(f"clock: {name} resumed but its inbox does not hear the tick "
                                f"after {self.timeout_s} s") from None
         self.ep.tick(step, state)
 
@@ -761,6 +830,9 @@ class ClockService:
             link["models"] = spec.sc.links.to_json()
         res.extra["link"] = link
         res.extra["processes"] = True
+        res.wall_s = self.wall_s
+        if self.ready_s is not None:
+            res.extra["ready_s"] = self.ready_s
         res.extra["restarts"] = list(self.restarts)
         if self.rate_hz:
             lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]

@@ -211,11 +211,11 @@ def _build(args: argparse.Namespace, n_seekers: int, ep: Endpoints) -> list[Proc
         specs.append(spec(v, [*kind, *scen_vehicle, *ep.vehicle_link(v), "--lockstep"], ready=READY))
     if "uav" in vehicles:
         specs.append(spec("supporter", ["service", "supporter", *scen, *common, *ep.service_link("uav"),
-                                        *ep.bus_args("supporter")], vehicle="uav"))
+                                        *ep.bus_args("supporter")], ready=READY, vehicle="uav"))
     for k in range(1, n_seekers + 1):
         specs.append(spec(f"seeker{k}", ["service", "seeker", "--seeker", str(k), *scen, *common,
                                          *ep.service_link(f"ugv{k}"), *ep.bus_args(f"seeker{k}")],
-                          vehicle=f"ugv{k}"))
+                          ready=READY, vehicle=f"ugv{k}"))
     return specs
 
 

@@ -7,6 +7,11 @@
 
 Start: the specs in order, each in its own process group; a spec with a
 ``ready`` regex must print a matching stdout line before the next one starts.
+With ``parallel=True`` (``flysend launch``) every process is started at once and
+the supervisor then waits until each one with a ``ready`` regex has printed it
+(``ready_timeout_s`` from the start, for each): the processes find each other
+themselves (Zenoh connections retry, a service re-sends its hello to its vehicle,
+the clock ticks once every agent said READY on the bus).
 Output: every stdout/stderr line of a child goes to our stdout as
 ``[name] line`` and, unchanged, to ``out_dir/logs/<name>.log``.
 End: when the main process exits, the others get SIGTERM to their process
@@ -98,7 +103,7 @@ class Supervisor:
                  ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S, stdout: IO[str] | None = None,
                  stderr: IO[str] | None = None, environ: Mapping[str, str] | None = None,
                  handle_signals: bool = True, max_restarts: int = 0,
-                 restart_env: Mapping[str, str] | None = None) -> None:
+                 restart_env: Mapping[str, str] | None = None, parallel: bool = False) -> None:
         names = [s.name for s in specs]
         if len(set(names)) != len(names):
             raise ValueError(f"process names must be unique: {names}")
@@ -110,6 +115,7 @@ class Supervisor:
         self.grace_s = float(grace_s)
         self.watchdog_s = watchdog_s
         self.ready_timeout_s = ready_timeout_s
+        self.parallel = bool(parallel)
         self._out = stdout if stdout is not None else sys.stdout
         self._err = stderr if stderr is not None else sys.stderr
         self._environ = os.environ if environ is None else environ
@@ -168,6 +174,7 @@ class Supervisor:
     # ------------------------------------------------------------ starting
 
     def _start_all(self) -> None:
+        started: list[tuple[_Child, float]] = []
         for spec in self.specs:
             if self._abort is not None:
                 return
@@ -176,8 +183,17 @@ class Supervisor:
             except OSError as exc:
                 self._fail(f"{spec.name}: could not start {spec.argv[0]}: {exc.strerror or exc}", 1)
                 return
-            if spec.ready is not None:
-                self._await_ready(child)
+            limit = time.monotonic() + self.ready_timeout_s
+            if spec.ready is None:
+                continue
+            if self.parallel:
+                started.append((child, limit))
+            else:
+                self._await_ready(child, limit)
+        for child, limit in started:
+            if self._abort is not None:
+                return
+            self._await_ready(child, limit)
 
     def _spawn(self, spec: ProcessSpec, *, restart: bool = False) -> _Child:
         path = self.out_dir / "logs" / f"{spec.name}.log"
@@ -208,8 +224,7 @@ class Supervisor:
         threading.Thread(target=self._reap, args=(child,), daemon=True, name=f"wait-{spec.name}").start()
         return child
 
-    def _await_ready(self, child: _Child) -> None:
-        limit = time.monotonic() + self.ready_timeout_s
+    def _await_ready(self, child: _Child, limit: float) -> None:
         while not child.ready.is_set():
             if self._check_abort():
                 return
