@@ -4,7 +4,10 @@
 # The default scenario (configs/terrain32.yaml, milp1, B = 27 cells) across containers: one
 # service per agent process and one Zenoh router; every bus process is a client of the router.
 # A service shares its vehicle's network namespace (network_mode), so their MAVLink link is loopback.
-#   docker compose up --build --abort-on-container-failure
+#   mkdir -p out && FLYSEND_UID=$(id -u) FLYSEND_GID=$(id -g) docker compose up --build --abort-on-container-failure
+# (the image runs as that uid, so ./out fills with files you own; default 1000). The router
+# is healthy once it accepts connections; the bus services start then, and every Zenoh
+# client retries its connection for 30 s anyway (--zenoh-connect-timeout-s).
 # The run is over when `clock` has exited (result.json and wire.mcap in ./out/compose/);
 # then `docker compose down` stops the router. FLYSEND_SIGNING_KEY is passed through from
 # your shell when set (MAVLink 2 signing); it is never written to this file.
@@ -16,19 +19,32 @@ services:
     volumes: ['./docker/zenoh-router.json5:/etc/zenoh/router.json5:ro']
     expose: [7447/tcp]
     init: true
+    healthcheck:
+      test: [CMD, nc, -z, 127.0.0.1, '7447']
+      interval: 2s
+      timeout: 2s
+      retries: 15
+      start_period: 1s
   clock:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, service, clock, --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --out, out/compose, --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
-    depends_on: [zenoh]
+    depends_on:
+      zenoh: {condition: service_healthy}
   uav:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, sitl, uav, --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14540', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
@@ -37,7 +53,10 @@ services:
     restart: 'no'
   ugv1:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, sitl, ugv, --seeker, '1', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14541', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
@@ -46,7 +65,10 @@ services:
     restart: 'no'
   ugv2:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, sitl, ugv, --seeker, '2', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14542', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
@@ -55,7 +77,10 @@ services:
     restart: 'no'
   ugv3:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, sitl, ugv, --seeker, '3', --config, configs/terrain32.yaml, --budget-cells, '27', --link, 'udpin:127.0.0.1:14543', --lockstep]
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
@@ -64,45 +89,69 @@ services:
     restart: 'no'
   supporter:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, service, supporter, --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14540', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
-    depends_on: [zenoh, clock, uav]
+    depends_on:
+      zenoh: {condition: service_healthy}
+      clock: {condition: service_started}
+      uav: {condition: service_started}
     network_mode: service:uav
   seeker1:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, service, seeker, --seeker, '1', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14541', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
-    depends_on: [zenoh, clock, ugv1]
+    depends_on:
+      zenoh: {condition: service_healthy}
+      clock: {condition: service_started}
+      ugv1: {condition: service_started}
     network_mode: service:ugv1
   seeker2:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, service, seeker, --seeker, '2', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14542', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
-    depends_on: [zenoh, clock, ugv2]
+    depends_on:
+      zenoh: {condition: service_healthy}
+      clock: {condition: service_started}
+      ugv2: {condition: service_started}
     network_mode: service:ugv2
   seeker3:
     image: flysend:0.1.0
-    build: {context: ., dockerfile: docker/Dockerfile}
+    build:
+      context: .
+      dockerfile: docker/Dockerfile
+      args: {ZENOH_VERSION: 1.10.2, FLYSEND_UID: '${FLYSEND_UID:-1000}', FLYSEND_GID: '${FLYSEND_GID:-1000}'}
     command: [flysend, service, seeker, --seeker, '3', --config, configs/terrain32.yaml, --framework, milp1, --budget-cells, '27', --run-id, run, --vehicle, 'udpout:127.0.0.1:14543', --zenoh-mode, client, --zenoh-connect, 'tcp/zenoh:7447']
     working_dir: /app
     environment: [PYTHONUNBUFFERED=1, FLYSEND_SIGNING_KEY]
     volumes: ['./configs:/app/configs:ro', './out:/app/out']
     init: true
     restart: 'no'
-    depends_on: [zenoh, clock, ugv3]
+    depends_on:
+      zenoh: {condition: service_healthy}
+      clock: {condition: service_started}
+      ugv3: {condition: service_started}
     network_mode: service:ugv3

@@ -32,6 +32,11 @@ from dataclasses import dataclass
 
 from protocol.errors import ConfigError
 
+ZENOH_VERSION = "1.10.2"
+"""The one Zenoh version of the project: the router image of docker-compose.yml
+(``eclipse/zenoh:<this>``), the eclipse-zenoh the flysend image installs (build arg) and
+pyproject's pin all derive from or are checked against it (tests/test_compose.py)."""
+
 MODES = ("peer", "client", "router")
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_CONNECT_TIMEOUT_S = 30.0

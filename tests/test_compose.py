@@ -11,9 +11,11 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import tomllib
 import yaml
 
 from protocol.signing import ENV_VAR
+from protocol.zenoh_config import ZENOH_VERSION
 from services.processes import launch_plan as lp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,8 +74,13 @@ def test_every_agent_runs_exactly_its_planned_process(doc, specs):
         assert values == s.env and bare == list(s.passthrough) == [ENV_VAR], s.name
         on_bus = any(a.startswith("--zenoh-") for a in s.argv)
         assert svc["depends_on"] if on_bus or s.depends_on else "depends_on" not in svc
-        assert svc.get("depends_on", []) == ([lp.COMPOSE_ROUTER_SERVICE] if on_bus else []) + list(s.depends_on)
-        assert svc["build"] == {"context": ".", "dockerfile": "docker/Dockerfile"}
+        # the bus services start once the router is healthy; the others once their peers started
+        want = ({lp.COMPOSE_ROUTER_SERVICE: {"condition": "service_healthy"}} if on_bus else {}) \
+            | {d: {"condition": "service_started"} for d in s.depends_on}
+        assert svc.get("depends_on", {}) == want, s.name
+        assert svc["build"] == {"context": ".", "dockerfile": "docker/Dockerfile",
+                                "args": {"ZENOH_VERSION": ZENOH_VERSION, "FLYSEND_UID": "${FLYSEND_UID:-1000}",
+                                         "FLYSEND_GID": "${FLYSEND_GID:-1000}"}}
         assert svc["working_dir"] == "/app"
         assert svc["volumes"] == ["./configs:/app/configs:ro", "./out:/app/out"]
         assert "--budget-cells" in s.argv and s.argv[s.argv.index("--budget-cells") + 1] == "27"
@@ -114,12 +121,98 @@ def test_router_and_image(doc):
     assert cfg["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]  # inside its own container network
     assert cfg["scouting"]["multicast"]["enabled"] is False
     assert "ports" not in router  # nothing published to the host
-    dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim$", dockerfile, re.M)
-    assert re.search(r"^RUN pip install \.", dockerfile, re.M)
-    assert not re.search(r"^ENTRYPOINT", dockerfile, re.M)
-    for src in re.findall(r"^COPY (\S+)", dockerfile, re.M):
+    # healthy once the router accepts connections on its port (BusyBox nc in the Alpine router image)
+    assert router["healthcheck"]["test"] == ["CMD", "nc", "-z", "127.0.0.1", "7447"]
+    assert int(router["healthcheck"]["retries"]) > 0
+
+
+def dockerfile_stages() -> list[str]:
+    text = (ROOT / "docker" / "Dockerfile").read_text()
+    return re.split(r"^(?=FROM )", text, flags=re.M)[1:]
+
+
+def test_the_image_builds_the_project_as_make_does():
+    build, runtime = dockerfile_stages()
+    assert re.match(r"FROM python:3\.11-slim AS build$", build, re.M)
+    assert re.search(r"apt-get install .*build-essential", build)  # a compiler for services/core/_astar.c
+    # the same build `make install` runs: pip on pyproject.toml + setup.py (which holds the extension)
+    copied = re.findall(r"^COPY (?!--from)(.+) \S+$", build, re.M)
+    assert {w for line in copied for w in line.split()} >= {"pyproject.toml", "setup.py", "protocol", "services",
+                                                           "sim_vehicles"}
+    assert re.search(r"^RUN pip wheel --no-deps --wheel-dir /wheels \.$", build, re.M)
+    assert re.match(r"FROM python:3\.11-slim$", runtime, re.M)
+    assert "build-essential" not in runtime and "gcc" not in runtime
+    assert re.findall(r"^COPY (.+)$", runtime, re.M) == ["--from=build /wheels /wheels"]  # nothing built locally
+    assert "import services.core._astar" in runtime  # the build fails without the compiled A*
+    assert not re.search(r"^ENTRYPOINT", build + runtime, re.M)
+    for src in {w for line in copied for w in line.split()}:
         assert (ROOT / src).exists(), src
+
+
+def test_the_image_runs_as_a_non_root_user_with_your_uid():
+    _, runtime = dockerfile_stages()
+    assert re.search(r"^ARG FLYSEND_UID=1000$", runtime, re.M) and re.search(r"^ARG FLYSEND_GID=1000$", runtime, re.M)
+    assert re.search(r'useradd --uid "\$FLYSEND_UID" --gid "\$FLYSEND_GID"', runtime)
+    users = re.findall(r"^USER (\S+)$", runtime, re.M)
+    assert users == ["flysend"]
+    assert runtime.index("USER flysend") > runtime.index("pip install")  # only the install runs as root
+    header = COMPOSE_FILE.read_text().split("\nname:", 1)[0]
+    assert "FLYSEND_UID=$(id -u) FLYSEND_GID=$(id -g) docker compose up" in header
+
+
+def test_zenoh_is_pinned_to_the_router_version_in_one_place(doc):
+    from importlib.metadata import version
+
+    router = doc["services"][lp.COMPOSE_ROUTER_SERVICE]
+    assert router["image"] == f"eclipse/zenoh:{ZENOH_VERSION}"
+    for name, svc in doc["services"].items():
+        if name != lp.COMPOSE_ROUTER_SERVICE:
+            assert svc["build"]["args"]["ZENOH_VERSION"] == ZENOH_VERSION
+    _, runtime = dockerfile_stages()
+    assert re.search(r"^ARG ZENOH_VERSION$", runtime, re.M)  # no default of its own
+    assert 'pip install /wheels/*.whl "eclipse-zenoh==${ZENOH_VERSION}"' in runtime
+    # no other Zenoh version written anywhere in the image, the generator or the pyproject pin
+    text = "\n".join((ROOT / f).read_text() for f in ("docker/Dockerfile", "services/processes/launch_plan.py"))
+    assert not re.search(r"\b1\.\d+\.\d+\b", text.replace("3.11", ""))
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert [d for d in deps if d.startswith("eclipse-zenoh")] == [f"eclipse-zenoh=={ZENOH_VERSION}"]
+    assert version("eclipse-zenoh") == ZENOH_VERSION  # the tests run the router's version too
+
+
+def _ignored(rules: list[str], path: str) -> bool:
+    """Docker's .dockerignore matching for the rules used here (no '!' exceptions): a path is out
+    when it or one of its parent directories matches a rule; ``**/`` matches any depth."""
+    import fnmatch
+
+    parts = path.split("/")
+    prefixes = ["/".join(parts[:i]) for i in range(1, len(parts) + 1)]
+    for rule in rules:
+        pats = [rule, rule[3:]] if rule.startswith("**/") else [rule]
+        for pat in pats:
+            for pre in prefixes:
+                if fnmatch.fnmatchcase(pre, pat) or (pat != rule and fnmatch.fnmatchcase(pre.split("/")[-1], pat)):
+                    return True
+    return False
+
+
+def test_dockerignore_keeps_build_outputs_out_of_the_context():
+    rules = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    assert not any(r.startswith("!") for r in rules)
+    assert not (ROOT / "docker" / "Dockerfile.dockerignore").exists()  # BuildKit would prefer it: one list
+    for path in (".venv/bin/python", ".git/HEAD", "out/compose/result.json", "build/lib/services/core/_astar.so",
+                 "services/core/_astar.cpython-311-x86_64-linux-gnu.so", "services/__pycache__/cli.cpython-311.pyc",
+                 "protocol/dialect/__pycache__/flysend_v20.cpython-311.pyc", "flysend.egg-info/PKG-INFO",
+                 ".pytest_cache/v/x", "dist/flysend-0.1.0.whl"):
+        assert _ignored(rules, path), path
+    for path in ("pyproject.toml", "setup.py", "README.md", "services/core/_astar.c", "services/core/planning.py",
+                 "protocol/dialect/flysend.xml", "protocol/dialect/flysend_v20.py", "sim_vehicles/sitl.py"):
+        assert not _ignored(rules, path), path
+    # and every file the image copies is in the context
+    build, _ = dockerfile_stages()
+    for line in re.findall(r"^COPY (?!--from)(.+) \S+$", build, re.M):
+        for src in line.split():
+            assert not _ignored(rules, src), src
 
 
 def test_signing_key_never_in_the_file(monkeypatch):
@@ -181,3 +274,20 @@ def test_compose_v2_reads_the_planned_commands_and_environment(specs):
         assert services[s.name]["environment"] == {**s.env, ENV_VAR: None}
     res = run_compose("config", "--format", "json", env_extra={ENV_VAR: "ef" * 32})
     assert json.loads(res.stdout)["services"]["seeker1"]["environment"][ENV_VAR] == "ef" * 32
+
+
+def test_compose_v2_reads_the_health_dependencies_and_build_args(specs):
+    res = run_compose("config", "--format", "json", env_extra={"FLYSEND_UID": "4321", "FLYSEND_GID": "765"})
+    assert res.returncode == 0, res.stderr
+    services = json.loads(res.stdout)["services"]
+    assert services[lp.COMPOSE_ROUTER_SERVICE]["healthcheck"]["test"] == ["CMD", "nc", "-z", "127.0.0.1", "7447"]
+    for s in specs:
+        deps = services[s.name].get("depends_on", {})
+        if any(a.startswith("--zenoh-") for a in s.argv):
+            assert deps[lp.COMPOSE_ROUTER_SERVICE]["condition"] == "service_healthy", s.name
+        for d in s.depends_on:
+            assert deps[d]["condition"] == "service_started", s.name
+        assert services[s.name]["build"]["args"] == {"ZENOH_VERSION": ZENOH_VERSION, "FLYSEND_UID": "4321",
+                                                     "FLYSEND_GID": "765"}
+    res = run_compose("config", "--format", "json")  # unset: the documented default uid/gid 1000
+    assert json.loads(res.stdout)["services"]["clock"]["build"]["args"]["FLYSEND_UID"] == "1000"

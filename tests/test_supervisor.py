@@ -45,6 +45,10 @@ CHILD = textwrap.dedent("""\
         extra = f" gpid={g.pid}"
     if opt("--make-file"):
         open(opt("--make-file"), "w").close()
+    if opt("--read-fifo"):  # blocks until a writer has opened and closed it
+        open(opt("--read-fifo")).read()
+    if opt("--write-fifo"):  # blocks until a reader has opened it
+        open(opt("--write-fifo"), "w").close()
     if "--no-ready" not in opts:
         print(f"ready {name} pid={os.getpid()}{extra}", flush=True)
     if opt("--exit") is not None:
@@ -151,6 +155,23 @@ def test_readiness_orders_start(child, tmp_path):
     assert (rc, err) == (0, "")
     assert out.index("[uav] ready uav") < out.index("[seeker1] hello from seeker1")
     assert sup.exit_codes == {"uav": -signal.SIGTERM, "seeker1": 0}
+
+
+def test_parallel_start_starts_everyone_then_waits_for_each_readiness(child, tmp_path):
+    # clock is ready only once uav (started after it) has opened the FIFO: ordered start cannot do it
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    specs = [child("clock", "--read-fifo", str(fifo), "--exit", "0"), child("uav", "--write-fifo", str(fifo))]
+    rc, out, err, sup = supervise(specs, tmp_path / "parallel", parallel=True)
+    assert (rc, err) == (0, ""), err
+    assert "[clock] ready clock" in out and "[uav] ready uav" in out
+    rc, _, err, sup = supervise(specs, tmp_path / "ordered", ready_timeout_s=0.5)
+    assert rc == 1 and err.startswith("flysend launch: clock: not ready after 0.5 s"), err
+    assert "uav" not in sup.exit_codes  # never started
+    # in parallel too, each process must become ready within ready_timeout_s of its start
+    rc, _, err, sup = supervise([child("clock"), child("uav", "--no-ready")], tmp_path / "late",
+                                parallel=True, ready_timeout_s=0.3)
+    assert rc == 1 and err.startswith("flysend launch: uav: not ready after 0.3 s") and err.count("\n") == 1, err
 
 
 def test_exit_before_ready_and_ready_timeout(child, tmp_path):

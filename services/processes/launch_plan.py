@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol.signing import ENV_VAR as SIGNING_ENV_VAR
-from protocol.zenoh_config import DEFAULT_ROUTER_PORT, free_tcp_port, tcp_endpoint
+from protocol.zenoh_config import DEFAULT_ROUTER_PORT, ZENOH_VERSION, free_tcp_port, tcp_endpoint
 
 TOPOLOGIES = ("local", "compose", "compose-tls")
 DEFAULT_RUN_ID = "run"
@@ -53,9 +53,20 @@ BASE_ENV = {"PYTHONUNBUFFERED": "1"}
 """Line-by-line output through pipes: the supervisor prefixes lines and waits for readiness lines."""
 
 COMPOSE_ROUTER_SERVICE = "zenoh"
-COMPOSE_ROUTER_IMAGE = "eclipse/zenoh:1.10.2"
-"""Keep the router's version equal to the eclipse-zenoh Python package's."""
+COMPOSE_ROUTER_IMAGE = f"eclipse/zenoh:{ZENOH_VERSION}"
+"""The router runs the Zenoh version the image's eclipse-zenoh is pinned to (one constant)."""
+COMPOSE_ROUTER_HEALTHCHECK = {
+    # The router image is Alpine with BusyBox: `nc -z` succeeds once the router accepts connections.
+    "test": ["CMD", "nc", "-z", "127.0.0.1", str(DEFAULT_ROUTER_PORT)],
+    "interval": "2s", "timeout": "2s", "retries": 15, "start_period": "1s",
+}
 COMPOSE_IMAGE = "flysend:0.1.0"
+COMPOSE_BUILD = {"context": ".", "dockerfile": "docker/Dockerfile",
+                 "args": {"ZENOH_VERSION": ZENOH_VERSION,
+                          # the image's user: run `FLYSEND_UID=$(id -u) FLYSEND_GID=$(id -g) docker compose ...`
+                          # so that ./out fills with files you own
+                          "FLYSEND_UID": "${FLYSEND_UID:-1000}", "FLYSEND_GID": "${FLYSEND_GID:-1000}"}}
+"""How compose builds the flysend image (docker/Dockerfile)."""
 COMPOSE_APP_DIR = "/app"
 COMPOSE_VEHICLE_PORT_BASE = 14540
 """Vehicle instance i (UAV 0, UGV k = k) listens on 14540 + i, as PX4 SITL numbers its offboard ports."""
@@ -253,7 +264,10 @@ COMPOSE_HEADER = """\
 # The default scenario ({config}, {framework}, B = {budget} cells) across containers: one
 # service per agent process and one Zenoh router; every bus process is a client of the router.
 # A service shares its vehicle's network namespace (network_mode), so their MAVLink link is loopback.
-#   docker compose up --build --abort-on-container-failure
+#   mkdir -p out && FLYSEND_UID=$(id -u) FLYSEND_GID=$(id -g) docker compose up --build --abort-on-container-failure
+# (the image runs as that uid, so ./out fills with files you own; default 1000). The router
+# is healthy once it accepts connections; the bus services start then, and every Zenoh
+# client retries its connection for 30 s anyway (--zenoh-connect-timeout-s).
 # The run is over when `clock` has exited (result.json and wire.mcap in ./{out}/);
 # then `docker compose down` stops the router. FLYSEND_SIGNING_KEY is passed through from
 # your shell when set (MAVLink 2 signing); it is never written to this file.
@@ -262,6 +276,8 @@ COMPOSE_HEADER = """\
 
 def compose_document(specs: Sequence[ProcessSpec]) -> dict:
     """The docker-compose document (a plain dict) for a compose-topology plan."""
+    import json
+
     router_cfg = "/etc/zenoh/router.json5"
     services: dict[str, dict] = {
         COMPOSE_ROUTER_SERVICE: {
@@ -270,14 +286,17 @@ def compose_document(specs: Sequence[ProcessSpec]) -> dict:
             "volumes": [f"./docker/zenoh-router.json5:{router_cfg}:ro"],
             "expose": [f"{DEFAULT_ROUTER_PORT}/tcp"],
             "init": True,
+            "healthcheck": dict(COMPOSE_ROUTER_HEALTHCHECK),
         }
     }
     for s in specs:
         on_bus = any(a.startswith("--zenoh-") for a in s.argv)
-        deps = ([COMPOSE_ROUTER_SERVICE] if on_bus else []) + list(s.depends_on)
+        # The bus services wait for a healthy router; the rest only need their peers started.
+        deps = ({COMPOSE_ROUTER_SERVICE: {"condition": "service_healthy"}} if on_bus else {}) \
+            | {d: {"condition": "service_started"} for d in s.depends_on}
         svc: dict = {
             "image": COMPOSE_IMAGE,
-            "build": {"context": ".", "dockerfile": "docker/Dockerfile"},
+            "build": json.loads(json.dumps(COMPOSE_BUILD)),
             "command": list(s.argv),
             "working_dir": COMPOSE_APP_DIR,
             "environment": [f"{k}={v}" for k, v in s.env.items()] + list(s.passthrough),
