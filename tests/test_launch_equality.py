@@ -44,6 +44,9 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     want = json.loads((tmp_path / "run" / "result.json").read_text())
     for key in COMPARED:
         assert got.get(key) == want.get(key), key
+    # the lockstep's wall time (tick 0 to the last report) and the wait for every agent's READY
+    assert isinstance(got["wall_s"], float) and got["wall_s"] > 0
+    assert isinstance(got["ready_s"], float) and got["ready_s"] >= 0
     # trajectories too, cell for cell (arrays.npz)
     from services.runtime.results import load_run
 
