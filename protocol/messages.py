@@ -36,6 +36,8 @@ class StepStatus(IntEnum):
     """Not a step's end: the agent's vehicle was restarted from its checkpoint (noticed in step ``step``)."""
     READY = 6
     """Not a step: the agent is subscribed and its consumers hear it; the clock starts on every agent's READY."""
+    SENT = 7
+    """Not a step's end: the supporter sent every map-cells message of step ``step`` (the seekers' barrier)."""
 
 
 Cell = tuple[int, int]

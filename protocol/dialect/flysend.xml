@@ -44,6 +44,9 @@
       <entry name="FLYSEND_STEP_STATUS_READY" value="6">
         <description>Not a step: the agent's process has subscribed to all of its inputs and its outputs reach their consumers; the clock ticks step 0 once every agent it expects has said so (STEP is 0).</description>
       </entry>
+      <entry name="FLYSEND_STEP_STATUS_SENT" value="7">
+        <description>Not the end of a step: the supporter has sent every FLYSEND_MAP_CELLS message of step STEP (the seekers' barrier for that step); its vehicle command and its checkpoint follow, then its OK.</description>
+      </entry>
     </enum>
   </enums>
   <messages>

@@ -387,8 +387,10 @@ FLYSEND_STEP_STATUS_VEHICLE_RESUMED = 5
 enums["FLYSEND_STEP_STATUS"][5] = EnumEntry("FLYSEND_STEP_STATUS_VEHICLE_RESUMED", """Not the end of a step: the agent's vehicle process was restarted and resumed from its checkpoint (noticed during step STEP); for the record only.""")
 FLYSEND_STEP_STATUS_READY = 6
 enums["FLYSEND_STEP_STATUS"][6] = EnumEntry("FLYSEND_STEP_STATUS_READY", """Not a step: the agent's process has subscribed to all of its inputs and its outputs reach their consumers; the clock ticks step 0 once every agent it expects has said so (STEP is 0).""")
-FLYSEND_STEP_STATUS_ENUM_END = 7
-enums["FLYSEND_STEP_STATUS"][7] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
+FLYSEND_STEP_STATUS_SENT = 7
+enums["FLYSEND_STEP_STATUS"][7] = EnumEntry("FLYSEND_STEP_STATUS_SENT", """Not the end of a step: the supporter has sent every FLYSEND_MAP_CELLS message of step STEP (the seekers' barrier for that step); its vehicle command and its checkpoint follow, then its OK.""")
+FLYSEND_STEP_STATUS_ENUM_END = 8
+enums["FLYSEND_STEP_STATUS"][8] = EnumEntry("FLYSEND_STEP_STATUS_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()

@@ -231,7 +231,11 @@ class _Service:
         """A tick of a step we already reported: a peer was restarted and may lack our report."""
         if k == self.last_done and self.last_status is not None:
             self._wait_consumers(self.want)
+            self._resend_inputs(k)
             self.clock.done(k, self.last_status)
+
+    def _resend_inputs(self, k: int) -> None:
+        """What a peer redoing step ``k`` needs from us besides our report (a seeker: its request)."""
 
     def _resume(self) -> bool:
         """Load our checkpoint if we were restarted; whether we were."""
@@ -299,13 +303,13 @@ class SeekerService(_Service):
             self.want[self.ep.ack_key] = {CLOCK_NAME: 1, **sup}
 
     def _receive_until_supporter_done(self, step: int) -> None:
-        """Merge every map-cell message that arrives until the supporter reports step ``step`` done.
+        """Merge every map-cell message that arrives until the supporter says it sent step ``step``'s.
 
-        The supporter reports after its last send of the step, on the same
-        session, so nothing it sent this step is still on the way — and a lost
-        or delayed message cannot hang the lockstep. A repeated tick of this
-        step means a peer was restarted: send our request again (a restarted
-        supporter lost it).
+        The supporter reports SENT (or, from a restarted one redoing a step, OK) after its last
+        send of the step, on the same session, so nothing it sent this step is still on the way —
+        and a lost or delayed message cannot hang the lockstep. (SENT comes before its vehicle
+        command and checkpoint, which thus run while we plan and move.) A repeated tick of this
+        step means a peer was restarted: send our request again (a restarted supporter lost it).
         """
         s = self.seeker
         while True:
@@ -317,12 +321,19 @@ class SeekerService(_Service):
             elif kind == "done" and ident == SUPPORTER_AGENT:
                 for v in self.tick_decoder.feed(frame):
                     if isinstance(v, StepDone) and v.agent == SUPPORTER_AGENT and v.step == step \
-                            and v.status == StepStatus.OK:
+                            and v.status in (StepStatus.SENT, StepStatus.OK):
                         return
             elif kind == "tick":
                 for v in self.tick_decoder.feed(frame):
                     if isinstance(v, StepTick) and v.step == step and v.state == RunState.RUNNING:
                         self._send_request(step, again=True)
+
+    def _resend_inputs(self, k: int) -> None:
+        # The supporter said SENT, so we finished step k; it died before its checkpoint and redoes
+        # the step from k - 1: it needs our ack, request and REQUESTED of step k again.
+        if self.last_status == StepStatus.OK and self.spec.policy != "none" and self._last_request is not None \
+                and self._last_request.step == k:
+            self._send_request(k, again=True)
 
     def _send_request(self, k: int, *, again: bool = False) -> None:
         if again:
@@ -474,6 +485,8 @@ class SupporterService(_Service):
                 msgs, _ = sup.step(k, requests, active)
                 for m in msgs:
                     self.ep.send_cells(m)
+                # The seekers' barrier: they merge, plan and move while we command our vehicle.
+                self.clock.done(k, StepStatus.SENT)
                 nxt = sup.next_cell()
                 path = [nxt] + sup.nav.upcoming(nxt, UAV_LOOKAHEAD - 1)
                 self._vehicle("set_path", self.link.set_path, path)
