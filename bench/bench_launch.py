@@ -10,7 +10,10 @@ measures:
   (nine processes importing, joining the bus and their vehicles, READY to the clock);
 * per-step lockstep cost: launch's ``wall_s`` (tick 0 to the last report, result.json) over its
   steps, against run's ``wall_s`` (the in-process simulation, same algorithms and frames) over
-  its steps; the difference is what the processes, the bus and the MAVLink links add per step.
+  its steps; the difference is what the processes, the bus and the MAVLink links add per step,
+  beside a Zenoh round trip measured right before (``bench_bus``'s warm ping-pong between two
+  processes, 64-byte frames). A lockstep step is ~10 hops between ~10 processes, each of which
+  must be woken up: on a busy machine every hop also waits for a core.
 
 The machine is shared: the 1-minute load average before each repetition is recorded, and the
 medians over ``--repeat`` repetitions are reported.
@@ -32,6 +35,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_bus
 
 
 def _cpu() -> float:
@@ -62,6 +66,9 @@ def once(args: argparse.Namespace, tmp: Path, i: int) -> dict:
     if args.trial is not None:
         scen += ["--trial", str(args.trial)]
     load = os.getloadavg()[0]
+    from bench_bus import bench_topology
+
+    rtt = bench_topology("peer", [64], 1000, 500)[0]["rtt_median_ms"]
     run = _timed(flysend + ["run", *scen, "--out", str(tmp / f"run{i}")])
     launch = _timed(flysend + ["launch", *scen, "--out", str(tmp / f"launch{i}")], "[clock] clock: step 0 recorded")
     r = json.loads((tmp / f"run{i}" / "result.json").read_text())
@@ -78,7 +85,7 @@ def once(args: argparse.Namespace, tmp: Path, i: int) -> dict:
         "wall_ratio": round(launch["wall_s"] / run["wall_s"], 2), "cpu_ratio": round(launch["cpu_s"] / run["cpu_s"], 2),
         "start_to_step0_s": launch["marker_s"], "ready_wait_s": lres.get("ready_s"),
         "lockstep_s": lres["wall_s"], "run_step_ms": round(run_step, 2), "launch_step_ms": round(launch_step, 2),
-        "overhead_step_ms": round(launch_step - run_step, 2),
+        "overhead_step_ms": round(launch_step - run_step, 2), "zenoh_rtt_ms": round(rtt, 3),
     }
 
 
@@ -103,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"median of {args.repeat}: run {med['run_wall_s']:.2f} s, launch {med['launch_wall_s']:.2f} s "
           f"(x{med['wall_ratio']:.2f} wall, x{med['cpu_ratio']:.2f} CPU); launch start to step 0 "
           f"{med.get('start_to_step0_s', float('nan')):.2f} s; per step: run {med['run_step_ms']:.1f} ms, "
-          f"launch {med['launch_step_ms']:.1f} ms (+{med['overhead_step_ms']:.1f} ms); "
+          f"launch {med['launch_step_ms']:.1f} ms (+{med['overhead_step_ms']:.1f} ms; a warm Zenoh round trip "
+          f"{med['zenoh_rtt_ms']:.2f} ms); "
           f"load {med['load_1min']:.1f} on {os.cpu_count()} CPUs")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
