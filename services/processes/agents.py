@@ -35,7 +35,7 @@ from services.core.seeker import Seeker
 from services.core.simulator import RunResult, SeekerResult
 from services.core.supporter import Supporter
 
-UAV_LOOKAHEAD = 16
+UAV_LOOKAHEAD = 8
 """Cells of the supporter's upcoming path loaded into the UAV's mission at once."""
 
 
