@@ -208,3 +208,110 @@ def test_refuses_instances_beyond_exact_float_range():
     # Composite costs ~ r * C per rank step; objective values must stay below 2**53.
     with pytest.raises(ValueError, match="too large to solve exactly"):
         allocate_bandwidth([0.5, 0.9] * 10, [10**9] * 20, 10**8, 0)
+
+
+# -- one kept model (issue 12) -------------------------------------------------
+def fill(e, d, budget, mins):
+    """The closed-form canonical optimum: the lower bounds, then fill by (-e, index) up to d."""
+    return greedy(e, d, budget, oracle_lower_bounds(mins, d, budget))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 12), st.integers(0, 2**32 - 1)), min_size=1, max_size=25))
+def test_one_model_across_calls_matches_the_fill(calls):
+    """Sequences of calls with growing and shrinking seeker counts edit one HiGHS model, never
+    rebuild it, and every answer equals the closed-form fill (an oracle, not the implementation)."""
+    from services.core import allocation
+
+    model = allocation._model()
+    highs = model.h
+    for r, seed in calls:
+        rng = np.random.default_rng(seed)
+        e = rng.choice([0.0, 0.1, 0.25, 0.5, 0.9, 1.0], r).tolist()
+        d = rng.integers(0, 40, r).tolist()
+        budget = int(rng.integers(0, 120))
+        mins = (rng.random(r) * 3 * (rng.random() < 0.5)).tolist()
+        if sum(oracle_lower_bounds(mins, d, budget)) > budget:
+            continue
+        assert allocate_bandwidth(e, d, budget, mins) == fill(e, d, budget, mins)
+    assert allocation._model() is model and model.h is highs and model.builds == 1
+    assert highs.getNumCol() == model.n <= max(r for r, _ in calls)
+    assert highs.getNumRow() == 3
+
+
+def exhaustive_bits(e, d, w, budget, mins):
+    lo = [min(math.ceil(m - 1e-9), di) for m, di in zip(mins, d)]
+    if sum(wi * li for wi, li in zip(w, lo)) > budget:
+        lo = [min(math.floor(m + 1e-9), di) for m, di in zip(mins, d)]
+    weights = [Fraction(x) for x in e]
+    best_key, best = None, None
+    for b in itertools.product(*(range(l, di + 1) for l, di in zip(lo, d))):
+        if sum(wi * bi for wi, bi in zip(w, b)) > budget:
+            continue
+        key = (sum(x * bi for x, bi in zip(weights, b)), sum(b), b)
+        if best_key is None or key > best_key:
+            best_key, best = key, list(b)
+    return best
+
+
+@st.composite
+def bit_instances(draw):
+    r = draw(st.integers(0, 4))
+    e = draw(st.lists(st.sampled_from([0.0, 0.1, 0.2, 0.25, 0.3, 0.5, 1.0]), min_size=r, max_size=r))
+    d = draw(st.lists(st.integers(0, 6), min_size=r, max_size=r))
+    w = draw(st.lists(st.sampled_from([1, 2, 3, 5, 17, 24]), min_size=r, max_size=r))
+    budget = draw(st.integers(0, 60))
+    mins = draw(st.lists(st.sampled_from([0.0, 0.5, 1.0, 2.0]), min_size=r, max_size=r))
+    return e, d, w, budget, mins
+
+
+@settings(max_examples=300, deadline=None)
+@given(bit_instances())
+def test_bit_costs_match_exhaustive_canonical_optimum(inst):
+    from services.core.allocation import allocate_bits
+
+    e, d, w, budget, mins = inst
+    expected = exhaustive_bits(e, d, w, budget, mins)
+    if expected is None:
+        with pytest.raises(ValueError, match="budget"):
+            allocate_bits(e, d, w, budget, mins)
+        return
+    got = allocate_bits(e, d, w, budget, mins)
+    assert all(type(v) is int for v in got)
+    assert sum(wi * g for wi, g in zip(w, got)) <= budget
+    assert got == expected
+
+
+def test_bit_costs_hand_checked_and_equal_costs():
+    from services.core.allocation import allocate_bits
+
+    # 17 bits a cell for seeker 0, 34 for seeker 1; 68 bits: eps 0.5*4 = 2.0 beats 0.9*2 = 1.8
+    assert allocate_bits([0.5, 0.9], [10, 10], [17, 34], 68, 0) == [4, 0]
+    # ... but 0.6 per cell at twice the price loses to 0.5: 0.5 * 2 = 1.0 > 0.6
+    assert allocate_bits([0.5, 0.6], [2, 10], [17, 34], 68, 0) == [2, 1]
+    # equal costs are allocate_bandwidth with floor(B / w) cells
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        r = int(rng.integers(1, 6))
+        e, d = rng.choice([0.0, 0.3, 0.5, 1.0], r).tolist(), rng.integers(0, 20, r).tolist()
+        bits, wbits = int(rng.integers(0, 500)), int(rng.integers(1, 30))
+        assert allocate_bits(e, d, [wbits] * r, bits, 0) == allocate_bandwidth(e, d, bits // wbits, 0)
+    with pytest.raises(ValueError, match="cell_bits must be positive integers"):
+        allocate_bits([0.5], [3], [0], 10, 0)
+    with pytest.raises(ValueError, match="cell_bits has 1 entries"):
+        allocate_bits([0.5, 0.5], [3, 3], [2], 10, 0)
+    with pytest.raises(ValueError, match="above the budget of 10 bits"):
+        allocate_bits([0.5, 0.5], [3, 3], [4, 5], 10, 2)
+    with pytest.raises(ValueError, match="budget_bits must be >= 0"):
+        allocate_bits([0.5], [3], [4], -1, 0)
+    assert allocate_bits([], [], [], 10, 0) == []
+
+
+def test_public_import_keeps_its_signature():
+    import inspect
+
+    import services.allocation
+
+    params = list(inspect.signature(services.allocation.allocate_bandwidth).parameters)
+    assert params == ["epsilons", "informative_counts", "budget_cells", "min_cells"]
+    assert services.allocation.allocate_bits is not None

@@ -1,17 +1,24 @@
-"""The compiled seeker A* (and every other speed-up) changes no result.
+"""The compiled planners (and every other speed-up) change no result.
 
-* ``plan_seeker`` (C, ``services/_astar.c``) returns the very path of
+* ``plan_seeker`` (C, ``services/core/_astar.c``) returns the very path of
   ``plan_seeker_reference`` (pure Python): hypothesis maps with unknown cells,
   obstacles, walled-in goals, 1 x N strips, lambda1 != 1, raw costs with
   inf/NaN/negatives, other dtypes; plus hand-checked cases.
 * Whole runs: every framework on the three shipped configs gives the same
   results (result.json's fields of commit 3d65b09, minus wall_s), trajectories,
-  beliefs and masks as (a) the same run forced
-  onto the reference planner (short horizon, so the oracle stays fast) and
-  (b) the unoptimised code, commit 3d65b09, whose full-run digests are in
-  GOLDEN below. Regenerate those only for an intended change of behaviour:
-  ``git archive <commit> | tar -x -C /tmp/base && cd /tmp/base &&
-  PYTHONPATH=/tmp/base /work/main/.venv/bin/python /work/main/tests/test_planning_fast.py``
+  beliefs and masks as (a) the same run forced onto the pure-Python incremental
+  planner and onto the from-scratch oracle ``plan_seeker_canonical`` (short
+  horizon, so the oracle stays fast) and (b) the digests in GOLDEN below.
+
+GOLDEN was first written by the unoptimised code (commit 3d65b09) and
+re-baselined once, for issue 12, when the seekers moved from the one-shot A*
+(ties: first pushed) to the incremental SeekerPlanner (ties: the canonical
+descent +x, -x, +y, -y on the exact cost-to-goal, see services/core/planning.py):
+equal-cost paths changed, so 24 of the 36 digests did (12 kept theirs); path
+costs still equal the Dijkstra oracle's. Regenerate only for an intended
+change of behaviour:
+``git archive <commit> | tar -x -C /tmp/base && cd /tmp/base &&
+PYTHONPATH=/tmp/base /work/main/.venv/bin/python /work/main/tests/test_planning_fast.py``
 """
 from __future__ import annotations
 
@@ -55,7 +62,7 @@ def run_digest(res) -> dict:
             "sha256": hashlib.sha256(blob).hexdigest()[:20]}
 
 
-# (config, framework, trial, budget cells) -> digest of the unoptimised code (commit 3d65b09).
+# (config, framework, trial, budget cells) -> digest (the unoptimised code's until issue 12, see above).
 GOLDEN_CASES = [(c, f, t, 27) for c in CONFIGS for f in FRAMEWORKS for t in (1, 3)] + [
     (c, f, 1, 4) for c in CONFIGS for f in ("milp0", "milp1")]
 GOLDEN: dict[str, dict] = {
@@ -63,38 +70,38 @@ GOLDEN: dict[str, dict] = {
     'terrain32/ui/3/27': {'total_cost': 1206.0, 'cells_sent': 0, 'steps': 59, 'sha256': '4a5cba2c636590fee6b6'},
     'terrain32/fi0/1/27': {'total_cost': 811.0, 'cells_sent': 3661, 'steps': 35, 'sha256': 'c2d7f648018c95d4e5db'},
     'terrain32/fi0/3/27': {'total_cost': 1146.0, 'cells_sent': 5292, 'steps': 59, 'sha256': '640f5207adb9286cb4c2'},
-    'terrain32/fi1/1/27': {'total_cost': 804.0, 'cells_sent': 3759, 'steps': 37, 'sha256': '0f7eb0cac167525dcb99'},
+    'terrain32/fi1/1/27': {'total_cost': 803.0, 'cells_sent': 3857, 'steps': 39, 'sha256': '4319cf3f5e4413da94e0'},
     'terrain32/fi1/3/27': {'total_cost': 1078.0, 'cells_sent': 5096, 'steps': 53, 'sha256': '73eae80c50f9e9854b07'},
     'terrain32/milp0/1/27': {'total_cost': 811.0, 'cells_sent': 581, 'steps': 35, 'sha256': 'fbe62b31c244001c9e5d'},
     'terrain32/milp0/3/27': {'total_cost': 1146.0, 'cells_sent': 686, 'steps': 59, 'sha256': 'cb3b910068dc1cd6a4ec'},
-    'terrain32/milp1/1/27': {'total_cost': 804.0, 'cells_sent': 651, 'steps': 37, 'sha256': 'c3f5956558b5c82fd6cb'},
+    'terrain32/milp1/1/27': {'total_cost': 803.0, 'cells_sent': 561, 'steps': 39, 'sha256': '236a71d26a3693935d4b'},
     'terrain32/milp1/3/27': {'total_cost': 1078.0, 'cells_sent': 736, 'steps': 53, 'sha256': 'f7ca95755c609e9b9412'},
     'terrain64/ui/1/27': {'total_cost': 1916.0, 'cells_sent': 0, 'steps': 65, 'sha256': '52fef330e8d4545c3620'},
     'terrain64/ui/3/27': {'total_cost': 1623.0, 'cells_sent': 0, 'steps': 41, 'sha256': 'ff9ea054cb647c173ff1'},
-    'terrain64/fi0/1/27': {'total_cost': 1834.0, 'cells_sent': 35550, 'steps': 69, 'sha256': 'c9f4dad23e385ae16b6c'},
-    'terrain64/fi0/3/27': {'total_cost': 1600.0, 'cells_sent': 26325, 'steps': 41, 'sha256': 'eb7fe902cad31bf55d05'},
-    'terrain64/fi1/1/27': {'total_cost': 1647.0, 'cells_sent': 37320, 'steps': 71, 'sha256': 'eabb358b8d3be19776d1'},
-    'terrain64/fi1/3/27': {'total_cost': 1630.0, 'cells_sent': 26325, 'steps': 41, 'sha256': '7ed88e44211888d2b763'},
-    'terrain64/milp0/1/27': {'total_cost': 1847.0, 'cells_sent': 1809, 'steps': 67, 'sha256': '7304403dbcd8b17f9138'},
-    'terrain64/milp0/3/27': {'total_cost': 1604.0, 'cells_sent': 1107, 'steps': 41, 'sha256': 'f5519fd81c1493669528'},
-    'terrain64/milp1/1/27': {'total_cost': 1690.0, 'cells_sent': 1863, 'steps': 69, 'sha256': '58d72858b995624a9708'},
-    'terrain64/milp1/3/27': {'total_cost': 1623.0, 'cells_sent': 1107, 'steps': 41, 'sha256': '2f7d390d8a6dcab49bf7'},
-    'maze30/ui/1/27': {'total_cost': 216.0, 'cells_sent': 0, 'steps': 105, 'sha256': 'b5f811a2c6c83d6d5de0'},
-    'maze30/ui/3/27': {'total_cost': 219.0, 'cells_sent': 0, 'steps': 108, 'sha256': '82b737a817132e3ad740'},
-    'maze30/fi0/1/27': {'total_cost': 156.0, 'cells_sent': 7581, 'steps': 73, 'sha256': '1f73e3a482fd6c39a997'},
-    'maze30/fi0/3/27': {'total_cost': 225.0, 'cells_sent': 11025, 'steps': 99, 'sha256': 'bbede41fe581eb984675'},
-    'maze30/fi1/1/27': {'total_cost': 116.0, 'cells_sent': 5621, 'steps': 45, 'sha256': '414b3ad06d7ce0957923'},
-    'maze30/fi1/3/27': {'total_cost': 137.0, 'cells_sent': 6713, 'steps': 56, 'sha256': 'd4c9bc4031c837ee490e'},
-    'maze30/milp0/1/27': {'total_cost': 142.0, 'cells_sent': 1211, 'steps': 73, 'sha256': '168ccecfba84e5dea7e3'},
-    'maze30/milp0/3/27': {'total_cost': 199.0, 'cells_sent': 1331, 'steps': 99, 'sha256': '598ed3e752421cba6ddd'},
-    'maze30/milp1/1/27': {'total_cost': 116.0, 'cells_sent': 919, 'steps': 45, 'sha256': '835a6637bcd89884608f'},
-    'maze30/milp1/3/27': {'total_cost': 157.0, 'cells_sent': 1204, 'steps': 64, 'sha256': '1beea7febea5440e5396'},
+    'terrain64/fi0/1/27': {'total_cost': 1834.0, 'cells_sent': 35550, 'steps': 69, 'sha256': '47f0721189d79fb49489'},
+    'terrain64/fi0/3/27': {'total_cost': 1600.0, 'cells_sent': 26325, 'steps': 41, 'sha256': 'fe2cfe7cf4b828faddfa'},
+    'terrain64/fi1/1/27': {'total_cost': 1647.0, 'cells_sent': 37320, 'steps': 71, 'sha256': 'f0f9678b71a1f5595e75'},
+    'terrain64/fi1/3/27': {'total_cost': 1630.0, 'cells_sent': 26325, 'steps': 41, 'sha256': '66d11f1f4c02c48075ec'},
+    'terrain64/milp0/1/27': {'total_cost': 1847.0, 'cells_sent': 1809, 'steps': 67, 'sha256': 'ebcadb139df192b095c3'},
+    'terrain64/milp0/3/27': {'total_cost': 1618.0, 'cells_sent': 1107, 'steps': 41, 'sha256': '8765f74c14418e4dd921'},
+    'terrain64/milp1/1/27': {'total_cost': 1692.0, 'cells_sent': 1863, 'steps': 69, 'sha256': 'b76e37eabd638985e6b7'},
+    'terrain64/milp1/3/27': {'total_cost': 1625.0, 'cells_sent': 1107, 'steps': 41, 'sha256': '92ea412edf9deeea91ad'},
+    'maze30/ui/1/27': {'total_cost': 216.0, 'cells_sent': 0, 'steps': 105, 'sha256': '42f2b53dbc5ef2677b95'},
+    'maze30/ui/3/27': {'total_cost': 221.0, 'cells_sent': 0, 'steps': 110, 'sha256': '264c0c8586bfc879042e'},
+    'maze30/fi0/1/27': {'total_cost': 162.0, 'cells_sent': 7875, 'steps': 73, 'sha256': '8daf35023b9a03ed80a5'},
+    'maze30/fi0/3/27': {'total_cost': 223.0, 'cells_sent': 10927, 'steps': 99, 'sha256': '57c0fb4c44660a89f390'},
+    'maze30/fi1/1/27': {'total_cost': 112.0, 'cells_sent': 5425, 'steps': 45, 'sha256': '6456cd83327f72f0a368'},
+    'maze30/fi1/3/27': {'total_cost': 137.0, 'cells_sent': 6713, 'steps': 56, 'sha256': '5c7fc91a728bf9663986'},
+    'maze30/milp0/1/27': {'total_cost': 144.0, 'cells_sent': 1227, 'steps': 73, 'sha256': '3ef2addde62e94fcf37a'},
+    'maze30/milp0/3/27': {'total_cost': 197.0, 'cells_sent': 1317, 'steps': 99, 'sha256': '325e2e599de246bf2c3e'},
+    'maze30/milp1/1/27': {'total_cost': 114.0, 'cells_sent': 855, 'steps': 45, 'sha256': 'acffc61bf6c0dc8bc4be'},
+    'maze30/milp1/3/27': {'total_cost': 163.0, 'cells_sent': 1223, 'steps': 66, 'sha256': '1dbc949b0bac34d76cb5'},
     'terrain32/milp0/1/4': {'total_cost': 811.0, 'cells_sent': 140, 'steps': 35, 'sha256': '21f9d3033773fb28790f'},
-    'terrain32/milp1/1/4': {'total_cost': 804.0, 'cells_sent': 148, 'steps': 37, 'sha256': '534750ac7ce9226abd6e'},
+    'terrain32/milp1/1/4': {'total_cost': 803.0, 'cells_sent': 156, 'steps': 39, 'sha256': '01e470e3d526004371f9'},
     'terrain64/milp0/1/4': {'total_cost': 1847.0, 'cells_sent': 268, 'steps': 67, 'sha256': '480af2a07ce3ab6d2ac2'},
-    'terrain64/milp1/1/4': {'total_cost': 1709.0, 'cells_sent': 268, 'steps': 67, 'sha256': 'b089882c730431bda00b'},
-    'maze30/milp0/1/4': {'total_cost': 142.0, 'cells_sent': 228, 'steps': 57, 'sha256': 'f42f765e6ef34f414dd8'},
-    'maze30/milp1/1/4': {'total_cost': 148.0, 'cells_sent': 304, 'steps': 76, 'sha256': 'f768e9ae0cb082534905'},
+    'terrain64/milp1/1/4': {'total_cost': 1684.0, 'cells_sent': 276, 'steps': 69, 'sha256': '718fdd79c7fe1d6ea550'},
+    'maze30/milp0/1/4': {'total_cost': 126.0, 'cells_sent': 228, 'steps': 57, 'sha256': 'a7faf872ea6ab5e0fe3d'},
+    'maze30/milp1/1/4': {'total_cost': 190.0, 'cells_sent': 368, 'steps': 92, 'sha256': '0a71a7686241a4504702'},
 }
 
 
@@ -123,8 +130,9 @@ from services.core.planning import plan_seeker, plan_seeker_reference, seeker_st
 
 
 def test_extension_is_built():
-    """``pip install -e .`` compiles services/_astar.c; without it every test below checks the fallback."""
+    """``pip install -e .`` compiles services/core/_astar.c and _dstar.c; without them the tests check the fallbacks."""
     assert planning._astar is not None, "services.core._astar missing: run pip install -e . (needs gcc)"
+    assert planning._dstar is not None, "services.core._dstar missing: run pip install -e . (needs gcc)"
 
 
 # -- hand-checked ------------------------------------------------------------
@@ -250,19 +258,31 @@ def test_fallback_warns_once_and_agrees(monkeypatch):
 
 
 # -- whole runs ---------------------------------------------------------------
+def _from_scratch(self):
+    """Seeker._planned_path by the from-scratch oracle: Dijkstra from the goal on the whole belief."""
+    p = self.params
+    costs = seeker_step_costs(self.belief, self.known, p.phi_obs, p.phi_u, p.lambda1)
+    return planning.plan_seeker_canonical(costs, self.pos, self.goal)
+
+
 @pytest.mark.parametrize("config", CONFIGS)
 def test_runs_match_the_reference_planner(config, monkeypatch):
-    """Every framework, short horizon: the fast run equals a run forced onto plan_seeker_reference."""
+    """Every framework, short horizon: the fast run equals runs forced onto the pure-Python
+    incremental planner and onto the from-scratch oracle (no search kept between steps)."""
     import services.core.seeker
 
     horizon = {"terrain32": 20, "terrain64": 8, "maze30": 20}[config]
     fast = [run_digest(_run(config, fw, 2, 9, horizon)) for fw in FRAMEWORKS]
-    monkeypatch.setattr(services.core.seeker, "plan_seeker", plan_seeker_reference)
-    slow = [run_digest(_run(config, fw, 2, 9, horizon)) for fw in FRAMEWORKS]
-    assert fast == slow
+    with monkeypatch.context() as m:
+        m.setattr(planning, "_dstar", None)
+        m.setattr(planning, "_warned_dstar", True)
+        fallback = [run_digest(_run(config, fw, 2, 9, horizon)) for fw in FRAMEWORKS]
+    monkeypatch.setattr(services.core.seeker.Seeker, "_planned_path", _from_scratch)
+    scratch = [run_digest(_run(config, fw, 2, 9, horizon)) for fw in FRAMEWORKS]
+    assert fast == fallback == scratch
 
 
 @pytest.mark.parametrize("case", GOLDEN_CASES, ids=lambda c: "/".join(map(str, c)))
-def test_full_runs_match_the_unoptimised_code(case):
+def test_full_runs_match_the_golden_digests(case):
     key = "/".join(map(str, case))
     assert run_digest(_run(*case)) == GOLDEN[key], f"{key} changed: see the module docstring"

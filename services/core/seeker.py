@@ -13,7 +13,7 @@ import numpy as np
 
 from protocol.messages import Cell, CellsAck, CellValue, MapCells, PathRequest, SensorPatch
 from services.core.params import Params
-from services.core.planning import plan_seeker, seeker_step_costs
+from services.core.planning import SeekerPlanner, seeker_step_costs
 
 
 def path_data(path: list[Cell], known: np.ndarray, m: int) -> list[Cell]:
@@ -64,6 +64,9 @@ class Seeker:
     _plan: Plan | None = field(init=False, default=None, repr=False)
     _plan_key: tuple | None = field(init=False, default=None, repr=False)
     _version: int = field(init=False, default=0, repr=False)
+    _planner: SeekerPlanner | None = field(init=False, default=None, repr=False)
+    _dirty: list = field(init=False, default_factory=list, repr=False)
+    """Row-major indices of cells whose belief may have changed since the planner last saw them."""
 
     def __post_init__(self) -> None:
         self.pos = self.start
@@ -82,6 +85,14 @@ class Seeker:
     silent_periods: list[list[int]] = field(init=False, default_factory=list)
     failed: bool = field(init=False, default=False)
     """Gave up: its belief holds no path to the goal (permanent, see check_status)."""
+
+    def __getstate__(self) -> dict:
+        """Pickled (service checkpoints) without the planner: it is rebuilt from the belief,
+        and its path depends on the belief alone, so a restored seeker plans the same."""
+        state = self.__dict__.copy()
+        state["_planner"] = None
+        state["_dirty"] = []
+        return state
 
     @property
     def arrived(self) -> bool:
@@ -110,12 +121,15 @@ class Seeker:
         inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
         o, x, y = o[inside], x[inside], y[inside]
         mask[y, x] = True
-        changed = int(np.count_nonzero(~self.known[y, x] | (self.belief[y, x] != o)))
+        diff = ~self.known[y, x] | (self.belief[y, x] != o)
+        changed = int(np.count_nonzero(diff))
         if changed:
             # Later duplicates of a cell win, as in a loop over the cells.
             self.known[y, x] = True
             self.belief[y, x] = o
             self._version += 1
+            if self._planner is not None:
+                self._dirty.append(y[diff] * w + x[diff])
         return changed
 
     def observe(self, cells: Iterable[CellValue]) -> None:
@@ -128,8 +142,12 @@ class Seeker:
         xs = slice(patch.x0, patch.x0 + patch.width)
         block = np.asarray(patch.values, dtype=self.belief.dtype).reshape(patch.height, patch.width)
         known = self.known[ys, xs]
-        if not known.all() or (self.belief[ys, xs] != block).any():
+        diff = ~known | (self.belief[ys, xs] != block)
+        if diff.any():
             self._version += 1
+            if self._planner is not None:
+                dy, dx = np.nonzero(diff)
+                self._dirty.append((dy + patch.y0) * self.shape[1] + (dx + patch.x0))
         known[...] = True
         self.belief[ys, xs] = block
         self.sensed[ys, xs] = True
@@ -191,16 +209,35 @@ class Seeker:
         key = (self.pos, self._version)
         if self._plan is not None and self._plan_key == key:
             return self._plan
-        p = self.params
-        costs = seeker_step_costs(self.belief, self.known, p.phi_obs, p.phi_u, p.lambda1)
-        path = plan_seeker(costs, self.pos, self.goal, p.lambda1)
+        path = self._planned_path()
         if path is None:
             # Unknown cells are optimistic, so this means the goal is walled in
             # by known obstacles: there is nothing to plan towards.
             path = [self.pos]
-        self._plan = Plan(path, path_uncertainty(path, self.known), path_data(path, self.known, p.m))
+        self._plan = Plan(path, path_uncertainty(path, self.known), path_data(path, self.known, self.params.m))
         self._plan_key = key
         return self._plan
+
+    def _planned_path(self) -> list[Cell] | None:
+        """Eq. (4) on the belief, by the incremental planner fed only the cells that changed.
+
+        The path is a function of the belief alone (the planner's canonical tie-break), so
+        replanning after any sequence of updates equals planning from scratch.
+        """
+        p = self.params
+        if self._planner is None:
+            costs = seeker_step_costs(self.belief, self.known, p.phi_obs, p.phi_u, p.lambda1)
+            self._planner = SeekerPlanner(costs, self.goal)
+            self._dirty.clear()
+        elif self._dirty:
+            idx = np.unique(np.concatenate(self._dirty)) if len(self._dirty) > 1 else self._dirty[0]
+            self._dirty.clear()
+            # seeker_step_costs (eq. 1) on just these cells
+            occ = np.where(self.known.ravel()[idx], self.belief.ravel()[idx], p.phi_u).astype(np.float64)
+            costs = occ + p.lambda1
+            costs[occ > p.phi_obs] = np.inf
+            self._planner.update(idx, costs)
+        return self._planner.plan(self.pos)
 
     def request(self, step: int) -> PathRequest:
         plan = self.plan()
