@@ -11,11 +11,18 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): $(BIN)/python pyproject.toml
+# Byte-compile the project at install time: a process reads the .pyc when present, even under
+# PYTHONDONTWRITEBYTECODE=1 (which only stops writing them), so no start-up recompiles the
+# 1.8 MB generated dialect (protocol/dialect/flysend_v20.py) and the rest; see README, Performance.
+COMPILE := protocol services sim_vehicles
+
+$(STAMP): $(BIN)/python pyproject.toml setup.py
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m compileall -q $(COMPILE)
 	touch $(STAMP)
 
 install: $(STAMP)
+	$(BIN)/python -m compileall -q $(COMPILE)
 
 demo: $(STAMP)
 	$(BIN)/flysend demo --out out/demo

@@ -3,6 +3,12 @@
 Each sub-command lives in the module that owns it and registers itself through
 a ``register(subparsers)`` function; this module only wires them together and
 turns :class:`protocol.errors.UserError` into a one-line error and exit 2.
+
+Start-up is lazy: :data:`COMMANDS` names every sub-command with its module and
+its one-line help, so ``flysend --help`` lists them all without importing any,
+and ``flysend X ...`` imports only X's module (and what it needs: matplotlib,
+scipy, Zenoh, ... load only for the commands that use them).
+tests/test_cli_lazy.py checks the table against the modules' register().
 """
 from __future__ import annotations
 
@@ -23,6 +29,27 @@ COMMAND_MODULES = [
     "protocol.logcli",
 ]
 
+# sub-command -> (its module, its help as the module's register() gives it), in COMMAND_MODULES order.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("services.commands.cmd_run", "run one scenario in-process and write result.json"),
+    "demo": ("services.commands.cmd_run", "the default scenario under UI, FI1 and MILP1, as the paper's Table 1"),
+    "launch": ("services.commands.cmd_launch",
+               "run one scenario as separate processes over Zenoh and MAVLink (docs/hil.md)"),
+    "service": ("services.commands.cmd_service",
+                "run one agent service (used by `flysend launch` and docker-compose)"),
+    "sweep": ("services.commands.cmd_sweep",
+              "run a scenario over trials, frameworks and budgets (Figures 6-7, Tables 1-2)"),
+    "reproduce": ("services.commands.cmd_sweep",
+                  "sweep terrain32, terrain64 and maze30 and write report.md against the paper"),
+    "loss-sweep": ("services.commands.cmd_loss", "total cost and data against the radio's frame-loss rate"),
+    "bench": ("services.commands.cmd_bench",
+              "measure run, step and sweep speed on this machine; write bench.json/bench.md"),
+    "bench-load": ("services.commands.cmd_bench_load",
+                   "load/soak benchmark: a big map, many seekers, over Zenoh (not CI)"),
+    "sitl": ("services.commands.cmd_sitl", "a simulated UAV or UGV speaking MAVLink 2 over UDP"),
+    "log": ("protocol.logcli", "inspect, recover and export wire logs (MCAP)"),
+}
+
 
 class OneLineParser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (and exit 2), like every user error."""
@@ -31,7 +58,18 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_word(argv: list[str]) -> str | None:
+    """The sub-command ``argv`` names (its first word not an option), or None."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The ``flysend`` parser. Without ``argv`` every command module is loaded (tests,
+    docs); with it only the module of the command ``argv`` names, the others being
+    listed from :data:`COMMANDS` (enough for ``--help`` and for a usage error)."""
     parser = OneLineParser(
         prog="flysend",
         description="Communication-aware aerial support for ground robots "
@@ -39,7 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
-    for name in COMMAND_MODULES:
+    if argv is None:
+        modules = COMMAND_MODULES
+    else:
+        word = _command_word(argv)
+        modules = [COMMANDS[word][0]] if word in COMMANDS else []
+    loaded: set[str] = set()
+    for name in modules:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
@@ -47,13 +91,22 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+        loaded.add(name)
+    if argv is not None:
+        # The rest by name and help only, in the table's order (argparse lists in insertion order).
+        for command, (name, help_text) in COMMANDS.items():
+            if name not in loaded and command not in sub.choices:
+                sub.add_parser(command, help=help_text, add_help=False)
+        order = list(COMMANDS)
+        sub._choices_actions.sort(key=lambda a: order.index(a.dest) if a.dest in order else len(order))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from protocol.errors import UserError
 
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)

@@ -1,21 +1,38 @@
-"""Figures: simulation frames in the style of the paper's Figures 8-9."""
+"""Figures: simulation frames in the style of the paper's Figures 8-9.
+
+Each panel is one image (``imshow``) plus one collection for the transmitted
+cells' red edges, not one patch per cell: drawing cost no longer grows with the
+number of cells sent. matplotlib is imported on first use (``flysend`` commands
+that draw nothing never load it).
+"""
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import to_rgb  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
+import numpy as np
 
 SEEKER_COLOURS = ["blue", "lightseagreen", "darkviolet", "darkorange", "crimson", "olive",
                   "teal", "goldenrod", "slateblue", "deeppink"]
-UNKNOWN = to_rgb("slategray")
-OBSTACLE = to_rgb("sandybrown")
+UNKNOWN = (0.4392156862745098, 0.5019607843137255, 0.5647058823529412)  # matplotlib's "slategray"
+OBSTACLE = (0.9568627450980393, 0.6431372549019608, 0.3764705882352941)  # "sandybrown"
+
+
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend, imported on first use."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _cell_squares(mask: np.ndarray) -> np.ndarray:
+    """The unit squares (corners, shape (n, 4, 2)) of the cells set in ``mask``, centred on (x, y)."""
+    ys, xs = np.nonzero(mask)
+    corners = np.array([(-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)])
+    return np.stack([xs, ys], axis=1)[:, None, :].astype(float) + corners[None, :, :]
 
 
 def _map_rgb(belief: np.ndarray, known: np.ndarray, phi_obs: int, phi_max: int) -> np.ndarray:
@@ -35,6 +52,11 @@ def draw_frames(rows: Sequence[tuple[str, object]], out_path: str | Path, *, phi
     the supporter transmitted edged in red, its start in magenta, its goal as a
     star and its path as a line. ``rows`` pairs a label with a RunResult.
     """
+    plt = _pyplot()
+    from matplotlib.collections import PolyCollection
+    from matplotlib.colors import to_rgb
+    from matplotlib.patches import Rectangle
+
     n_rows = len(rows)
     n_cols = max(len(r.seekers) for _, r in rows)
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.2 * n_cols, 3.2 * n_rows), squeeze=False)
@@ -53,9 +75,9 @@ def draw_frames(rows: Sequence[tuple[str, object]], out_path: str | Path, *, phi
             rgb[shade] = 0.65 * rgb[shade] + 0.35 * np.array(colour)
             h, w = s.belief.shape
             ax.imshow(rgb, origin="lower", extent=(-0.5, w - 0.5, -0.5, h - 0.5), interpolation="nearest")
-            ys, xs = np.nonzero(s.received)
-            for x, y in zip(xs, ys):
-                ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor="red", linewidth=0.6))
+            if s.received.any():
+                ax.add_collection(PolyCollection(_cell_squares(s.received), facecolors="none", edgecolors="red",
+                                                 linewidths=0.6), autolim=False)
             ax.add_patch(Rectangle((s.start[0] - 0.5, s.start[1] - 0.5), 1, 1, color="magenta"))
             tx = [c[0] for c in s.trajectory]
             ty = [c[1] for c in s.trajectory]
@@ -76,5 +98,5 @@ def save_figure(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _pyplot().close(fig)
     return path
