@@ -36,7 +36,8 @@ def path_uncertainty(path: list[Cell], known: np.ndarray) -> float:
     """Path uncertainty epsilon, eq. (6): the fraction of pi_hat in unexplored cells."""
     if not path:
         return 0.0
-    unknown = sum(1 for (x, y) in path if not known[y, x])
+    xy = np.asarray(path, dtype=np.intp)
+    unknown = len(path) - int(np.count_nonzero(known[xy[:, 1], xy[:, 0]]))
     return unknown / len(path)
 
 

@@ -32,7 +32,9 @@ def transfer_map(sent: np.ndarray, occ: np.ndarray, phi_u: float) -> np.ndarray:
     occ = np.asarray(occ)
     if sent.shape != occ.shape:
         raise ValueError(f"sent has shape {sent.shape} but occ has {occ.shape}")
-    return np.where(sent, occ.astype(float, copy=False), float(phi_u))
+    out = np.full(occ.shape, float(phi_u))
+    np.copyto(out, occ, casting="unsafe", where=sent)  # = np.where(sent, occ, phi_u), one pass
+    return out
 
 
 def explored_waypoints(waypoints: Iterable[Cell], known: np.ndarray) -> list[Cell]:
@@ -102,8 +104,12 @@ def value_of_information(
             f"shapes differ: roi {np.shape(roi)}, transfer_prev {np.shape(transfer_prev)}, "
             f"occ {occ.shape}, known {known.shape}"
         )
-    diff = np.asarray(transfer_prev, dtype=float) - occ.astype(float, copy=False)
-    return np.where(known, np.asarray(roi, dtype=float) * diff, 0.0)
+    # Two in-place passes, no full-size temporaries: the same float64 products as
+    # np.where(known, roi * (transfer_prev - occ), 0.0).
+    out = np.zeros(known.shape)
+    np.subtract(np.asarray(transfer_prev, dtype=float), occ, out=out, where=known, casting="unsafe")
+    np.multiply(out, np.asarray(roi, dtype=float), out=out, where=known)
+    return out
 
 
 def informative_mask(voi: np.ndarray) -> np.ndarray:
