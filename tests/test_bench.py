@@ -48,12 +48,24 @@ def test_quick_bench_json_shape(quick):
     grid = {(r["size"], r["seekers"]) for r in doc["scaling"]}
     assert grid == {(s, k) for s in plan["sizes"] for k in plan["teams"]}
     for r in doc["scaling"]:
-        assert r["steps"] == plan["scale_steps"] and r["wall_ms_per_step"] > 0
+        assert r["steps"] == plan["scale_steps"] and r["wall_ms_per_step"] > 0 and r["cpu_ms_per_step"] > 0
         assert _is_stats(r["supporter_step"]) and r["supporter_step"]["n"] == r["steps"]
         # the parts happen inside the supporter's step
         assert r["voi"]["mean_ms"] + r["allocation"]["mean_ms"] <= r["supporter_step"]["mean_ms"] + 1e-3
+        sp = r["split_ms"]
+        assert set(sp) == set(bench.SCALE_PARTS) | {"first_step_ms"}
+        assert all(sp[k] >= 0 for k in bench.SCALE_PARTS) and sp["whole"] > 0 and sp["first_step_ms"] > 0
+        # the split adds up to the whole step (bookkeeping is the rest)
+        assert sp["planning"] + sp["voi"] + sp["allocation"] + sp["bookkeeping"] == pytest.approx(sp["whole"], abs=0.01)
+    st = doc["startup"]
+    for kind in ("compiled", "no_bytecode"):
+        assert st[kind]["wall_s"] > 0 and st[kind]["cpu_s"] > 0 and len(st[kind]["wall_s_all"]) == st["repeats"]
+    assert {t["target"].split(":")[0] for t in doc["targets"]} >= {"256x256, 20 seekers, MILP1", "flysend run, paper's team, whole process incl. frames.png"}
+    assert all(t["met"] is None for t in doc["targets"])  # --quick judges nothing
     s = doc["sweep"]
     assert s["runs"] >= s["runs_per_trial"] * s["trials"] and s["runs_per_s"] > 0 and s["trials_per_s"] > 0
+    m = s["milp1_terrain32"]
+    assert m["runs"] == len(plan["sweep_budgets"]) * plan["milp1_trials"] + 1 and m["runs_per_s"] > 0
     assert s["reproduction_runs"] == 50 * 3 * 29
 
 
@@ -63,6 +75,8 @@ def test_quick_bench_markdown(quick):
     assert md.count("\n| terrain32 |") == 2  # the wall-time row and the per-step row
     assert sum(line.startswith("| 32 | ") or line.startswith("| 64 | ") for line in md.splitlines()) == 4
     assert f"{doc['machine']['cores']} cores" in md and "runs/s" in md
+    assert "| side | seekers | planning | VoI | allocation | bookkeeping | whole step | first step |" in md
+    assert "**Targets**" in md and md.count("| not measured |") == len(doc["targets"])
 
 
 def test_instrumentation_restores_and_changes_nothing():
@@ -71,18 +85,20 @@ def test_instrumentation_restores_and_changes_nothing():
     from services.runtime.runs import run_one
     from services.runtime.config import load_config, trial_team
 
-    before = (services.core.seeker.plan_seeker, services.core.supporter.allocate_bandwidth, services.core.supporter.Supporter.step)
+    before = (services.core.seeker.Seeker.plan, services.core.supporter.allocate_bandwidth, services.core.supporter.Supporter.step)
     sc = load_config(bench.ROOT / "configs" / "terrain32.yaml")
     team = trial_team(sc, 1)
     plain = run_one(sc, "milp1", 9, team, 1, None, wire_log=False).to_json()
     timer = bench.PartTimer()
     with bench.instrumented(timer):
         timed = run_one(sc, "milp1", 9, team, 1, None, wire_log=False).to_json()
-    assert (services.core.seeker.plan_seeker, services.core.supporter.allocate_bandwidth,
+    assert (services.core.seeker.Seeker.plan, services.core.supporter.allocate_bandwidth,
             services.core.supporter.Supporter.step) == before
+    assert "plan" in services.core.seeker.Seeker.__dict__ and not hasattr(services.core.seeker.Seeker.plan, "__wrapped__")
     plain.pop("wall_s"), timed.pop("wall_s")
     assert plain == timed
     assert len(timer.per_step("supporter_step")) == timed["steps"]
+    assert len(timer.walls) == timed["steps"] and all(w > 0 for w in timer.walls)
 
 
 def test_part_timer_sums_per_step():

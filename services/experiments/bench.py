@@ -7,10 +7,19 @@ One invocation measures, on one machine in one process (plus a small worker pool
 * ``step_parts`` — per step, the supporter's parts (VoI maps of eqs. 12-14,
   the MILP allocation of eq. 15, cell selection, exploration of eqs. 8-11) and
   its whole ``step``, and a seeker's planning (eq. 1 costs + the A* of eq. 4);
-* ``scaling`` — the same per-step times on generated terrains of 32..256 cells
-  a side and teams of 1..20 seekers (MILP1, a fixed number of steps each);
+* ``scaling`` — per-step times on generated terrains of 64..1024 cells a side
+  and teams of 3..50 seekers (MILP1, a fixed number of steps each), split into
+  the seekers' planning (``Seeker.plan``: the incremental planner, eq. 4, with
+  eqs. 5-6), VoI (eqs. 12-14), allocation (eq. 15) and bookkeeping (the rest
+  of the step: sensing, frames, cell selection, exploration, moves); the first
+  step (the planners' initial searches) is reported apart;
 * ``sweep`` — runs and trials per second of a sweep on a process pool
-  (``services.experiments.sweep.run_sweep`` when it is there, else a plain pool).
+  (``services.experiments.sweep.run_sweep`` when it is there, else a plain pool),
+  and the issue-12 target's sweep: MILP1 on terrain32 only;
+* ``startup`` — ``flysend run`` on the paper's team as a whole process, with
+  ``PYTHONDONTWRITEBYTECODE=1``, from a copy of the sources with the install's
+  ``.pyc`` and from one with no bytecode at all;
+* ``targets`` — issue 12's targets against the numbers above.
 
 Writes ``DIR/bench.json`` and ``DIR/bench.md`` (tables for the README). Timing
 wraps the algorithm functions from outside; the algorithms never read a clock.
@@ -33,11 +42,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ("terrain32", "terrain64", "maze30")
 FRAMEWORKS = ("ui", "fi0", "fi1", "milp0", "milp1")
-SIZES = (32, 64, 128, 256)
-TEAMS = (1, 5, 10, 20)
+SIZES = (64, 128, 256, 512, 1024)
+TEAMS = (3, 10, 20, 50)
 SWEEP_BUDGETS = (3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 40, 50, 60)  # services.experiments.sweep.DEFAULT_BUDGETS
 REPRODUCTION_RUNS = 50 * 3 * (3 + 2 * len(SWEEP_BUDGETS))
 PARTS = ("voi", "allocation", "selection", "exploration", "supporter_step", "seeker_planning")
+SCALE_PARTS = ("planning", "voi", "allocation", "bookkeeping", "whole")
 
 
 @dataclasses.dataclass
@@ -53,13 +63,16 @@ class Plan:
     sweep_trials: int
     sweep_budgets: tuple[int, ...]
     jobs: int
+    milp1_trials: int = 1
+    startup_repeats: int = 1
 
 
 def bench_plan(quick: bool, jobs: int | None = None) -> Plan:
     jobs = jobs or min(2, os.cpu_count() or 1)
     if quick:
-        return Plan(("terrain32",), 1, (32, 64), (1, 5), 4, ("terrain32",), 1, (9, 27), jobs)
-    return Plan(CONFIGS, 3, SIZES, TEAMS, 20, CONFIGS, 1, SWEEP_BUDGETS, jobs)
+        return Plan(("terrain32",), 1, (32, 64), (1, 5), 4, ("terrain32",), 1, (9, 27), jobs, 1, 1)
+    # MILP1 sweep: 5 trials x 13 budgets = 65 runs (the issue measured 60)
+    return Plan(CONFIGS, 3, SIZES, TEAMS, 20, CONFIGS, 1, SWEEP_BUDGETS, jobs, 5, 3)
 
 
 # -- timing the parts ---------------------------------------------------------
@@ -75,14 +88,19 @@ class PartTimer:
         self.steps: list[dict[str, float]] = []
         self.calls: dict[str, list[float]] = defaultdict(list)
         self._cur: dict[str, float] = defaultdict(float)
+        self.walls: list[float] = []  # wall time of each step's interval, aligned with ``steps``
+        self._mark = time.perf_counter()
 
     def add(self, part: str, dt: float) -> None:
         self._cur[part] += dt
         self.calls[part].append(dt)
 
     def end_step(self) -> None:
+        now = time.perf_counter()
         if self._cur:
             self.steps.append(dict(self._cur))
+            self.walls.append(now - self._mark)
+        self._mark = now
         self._cur = defaultdict(float)
 
     def finish(self) -> None:
@@ -90,6 +108,8 @@ class PartTimer:
         if self._cur and self.steps:
             for k, v in self._cur.items():
                 self.steps[-1][k] = self.steps[-1].get(k, 0.0) + v
+            self.walls[-1] += time.perf_counter() - self._mark
+            self._mark = time.perf_counter()
             self._cur = defaultdict(float)
         else:
             self.end_step()
@@ -122,16 +142,17 @@ def instrumented(timer: PartTimer) -> Iterator[PartTimer]:
 
     patches = [(sup_mod, name, "voi") for name in
                ("region_of_interest", "transfer_map", "value_of_information", "informative_mask")]
-    patches += [(sup_mod, "allocate_bandwidth", "allocation"), (sup_mod, "select_cells", "selection"),
-                (seeker_mod, "plan_seeker", "seeker_planning"), (seeker_mod, "seeker_step_costs", "seeker_planning")]
+    patches += [(sup_mod, "allocate_bandwidth", "allocation"), (sup_mod, "select_cells", "selection")]
     saved = []
     for mod, name, part in patches:
         if hasattr(mod, name):
             saved.append((mod, name, getattr(mod, name)))
             setattr(mod, name, _timed(getattr(mod, name), timer, part))
-    cls = sup_mod.Supporter
-    for name, part, boundary in (("step", "supporter_step", True), ("_decide_motion", "exploration", False)):
-        saved.append((cls, name, getattr(cls, name)))
+    methods = [(sup_mod.Supporter, "step", "supporter_step", True),
+               (sup_mod.Supporter, "_decide_motion", "exploration", False),
+               (seeker_mod.Seeker, "plan", "seeker_planning", False)]  # eq. 4 (incremental) + eqs. 5-6
+    for cls, name, part, boundary in methods:
+        saved.append((cls, name, cls.__dict__[name]))
         setattr(cls, name, _timed(getattr(cls, name), timer, part, step_boundary=boundary))
     try:
         yield timer
@@ -211,24 +232,46 @@ def scaled_scenario(size: int, seekers: int, steps: int, seed: int = 0):
                                sim=dataclasses.replace(base.sim, max_steps=steps))
 
 
+def _scale_row(timer: PartTimer, steps: int, wall: float) -> dict:
+    """Per-step ms of the scaling table's parts, over the steps after the first, and the first step."""
+    per = []
+    for st, whole in zip(timer.steps, timer.walls):
+        planning, voi, alloc = st.get("seeker_planning", 0.0), st.get("voi", 0.0), st.get("allocation", 0.0)
+        per.append({"planning": planning, "voi": voi, "allocation": alloc,
+                    "bookkeeping": max(whole - planning - voi - alloc, 0.0), "whole": whole})
+    steady = per[1:] or per
+    r = lambda v: round(1e3 * v, 3)  # noqa: E731
+    out = {part: r(statistics.fmean(p[part] for p in steady)) if steady else None for part in SCALE_PARTS}
+    out["first_step_ms"] = r(per[0]["whole"]) if per else None
+    return out
+
+
 def bench_scaling(plan: Plan, log: Callable[[str], None]) -> list[dict]:
     """Per-step times on generated maps of each size with each team size (MILP1, the config budget)."""
+    import gc
+
     from services.runtime.runs import run_one
 
     rows = []
     for size in plan.sizes:
         for r in plan.teams:
             sc = scaled_scenario(size, r, plan.scale_steps)
+            gc.collect()
             timer = PartTimer()
             with instrumented(timer):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = run_one(sc, "milp1", sc.sim.budget_cells, sc.team, None, None, wire_log=False)
-                wall = time.perf_counter() - t0
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             summary = _parts_summary(timer)
+            split = _scale_row(timer, res.steps, wall)
             rows.append({"size": size, "seekers": r, "steps": res.steps,
-                         "wall_ms_per_step": round(1e3 * wall / max(res.steps, 1), 3), **summary})
-            log(f"  {size}x{size}, {r} seekers: supporter {summary['supporter_step']['mean_ms']} ms/step, "
-                f"planning {summary['seeker_planning']['mean_ms']} ms/step")
+                         "wall_ms_per_step": round(1e3 * wall / max(res.steps, 1), 3),
+                         "cpu_ms_per_step": round(1e3 * cpu / max(res.steps, 1), 3),
+                         "split_ms": split, **summary})
+            log(f"  {size}x{size}, {r} seekers: {split['whole']} ms/step (planning {split['planning']}, "
+                f"VoI {split['voi']}, allocation {split['allocation']}, bookkeeping {split['bookkeeping']}); "
+                f"first step {split['first_step_ms']} ms")
+            del sc, res, timer
     return rows
 
 
@@ -277,7 +320,75 @@ def bench_sweep(plan: Plan, log: Callable[[str], None]) -> dict:
            "reproduction_runs": REPRODUCTION_RUNS,
            "reproduction_estimate_min": round(REPRODUCTION_RUNS / (runs / wall) / 60, 1) if runs else None}
     log(f"  sweep: {runs} runs in {wall:.1f} s on {plan.jobs} workers = {doc['runs_per_s']} runs/s")
+    if experiments is not None and hasattr(experiments, "run_sweep"):
+        doc["milp1_terrain32"] = _milp1_sweep(experiments, plan)
+        m = doc["milp1_terrain32"]
+        log(f"  sweep MILP1 terrain32: {m['runs']} runs in {m['wall_s']} s = {m['runs_per_s']} runs/s")
     return doc
+
+
+def _milp1_sweep(experiments, plan: Plan) -> dict:
+    """Issue 12's sweep target: MILP1 on terrain32 over the default budgets, ``plan.jobs`` workers,
+    a fresh store (what ``flysend sweep --frameworks milp1 --jobs 2`` does)."""
+    c0 = _children_cpu()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp, open(os.devnull, "w") as devnull:
+        res = experiments.run_sweep(_scenario("terrain32"), Path(tmp), frameworks=["milp1"],
+                                    budgets=list(plan.sweep_budgets), trials=plan.milp1_trials,
+                                    jobs=plan.jobs, progress=False, log=devnull)
+    wall = time.perf_counter() - t0
+    return {"runs": res.ran, "jobs": plan.jobs, "wall_s": round(wall, 3), "runs_per_s": round(res.ran / wall, 3),
+            "cpu_s": round(_children_cpu() - c0 + 0.0, 3)}
+
+
+def _children_cpu() -> float:
+    import resource
+
+    ru_self, ru_kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru_self.ru_utime + ru_self.ru_stime + ru_kids.ru_utime + ru_kids.ru_stime
+
+
+def bench_startup(plan: Plan, log: Callable[[str], None]) -> dict:
+    """``flysend run`` on the paper's team (terrain32, MILP1, B = 27, frames.png included) as a whole
+    process under PYTHONDONTWRITEBYTECODE=1, from a copy of the sources: with the ``.pyc`` that
+    ``make install`` compiles (``python -m compileall -q``) and with no bytecode at all."""
+    import shutil
+    import subprocess
+
+    out: dict = {"command": "flysend run --config configs/terrain32.yaml --framework milp1 --budget-cells 27 "
+                            "--out DIR", "env": "PYTHONDONTWRITEBYTECODE=1", "repeats": plan.startup_repeats}
+    with tempfile.TemporaryDirectory(prefix="flysend-startup-") as tmp:
+        src = Path(tmp) / "src"
+        for pkg in ("protocol", "services", "sim_vehicles", "configs"):
+            shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(src)}
+        argv = [sys.executable, "-m", "services.commands.cli", "run", "--config", "configs/terrain32.yaml",
+                "--framework", "milp1", "--budget-cells", "27", "--out", str(Path(tmp) / "run")]
+
+        def measure() -> dict:
+            import resource
+
+            def kids() -> float:
+                ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+                return ru.ru_utime + ru.ru_stime
+
+            walls, cpus = [], []
+            for _ in range(plan.startup_repeats):
+                c0, t0 = kids(), time.perf_counter()
+                subprocess.run(argv, cwd=src, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               check=False, timeout=600)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(kids() - c0)
+            return {"wall_s": round(min(walls), 3), "cpu_s": round(min(cpus), 3),
+                    "wall_s_all": [round(w, 3) for w in walls]}
+
+        out["no_bytecode"] = measure()
+        subprocess.run([sys.executable, "-m", "compileall", "-q", "protocol", "services", "sim_vehicles"],
+                       cwd=src, check=True, timeout=600, stdout=subprocess.DEVNULL)
+        out["compiled"] = measure()
+    log(f"  flysend run, whole process: {out['compiled']['wall_s']} s with install-time .pyc, "
+        f"{out['no_bytecode']['wall_s']} s with no bytecode")
+    return out
 
 
 def machine_facts() -> dict:
@@ -310,8 +421,51 @@ def run_benchmarks(quick: bool = False, jobs: int | None = None, log: Callable[[
     doc["scaling"] = bench_scaling(plan, log)
     log("sweep ...")
     doc["sweep"] = bench_sweep(plan, log)
+    log("start-up ...")
+    doc["startup"] = bench_startup(plan, log)
+    doc["targets"] = targets(doc)
     doc["total_s"] = round(time.perf_counter() - t0, 2)
     return doc
+
+
+def targets(doc: dict) -> list[dict]:
+    """Issue 12's targets, each with what was measured and whether it holds (None: not measured)."""
+    rows = {(r["size"], r["seekers"]): r for r in doc["scaling"]}
+    out = []
+    big = rows.get((256, 20))
+    out.append({"target": "256x256, 20 seekers, MILP1: whole in-process step <= 40 ms",
+                "measured": None if big is None else
+                f"{big['split_ms']['whole']:.1f} ms (steps 2..{big['steps']}; "
+                f"{big['wall_ms_per_step']:.1f} ms with the first step)",
+                "met": None if big is None else big["split_ms"]["whole"] <= 40.0})
+    huge = rows.get((1024, 20))
+    out.append({"target": "1024x1024, 20 seekers: a run completes",
+                "measured": None if huge is None else
+                f"{huge['steps']} steps at {huge['split_ms']['whole']:.0f} ms/step (first step "
+                f"{huge['split_ms']['first_step_ms'] / 1e3:.1f} s); a whole run: see the README",
+                "met": None if huge is None else huge["steps"] == doc["plan"]["scale_steps"]})
+    st = doc.get("startup") or {}
+    if st:
+        out.append({"target": "flysend run, paper's team, whole process incl. frames.png: <= 2 s, no bytecode cache",
+                    "measured": f"{st['no_bytecode']['wall_s']:.2f} s wall ({st['no_bytecode']['cpu_s']:.2f} s CPU) "
+                                f"with no .pyc; {st['compiled']['wall_s']:.2f} s wall "
+                                f"({st['compiled']['cpu_s']:.2f} s CPU) with install-time .pyc",
+                    "met": st["no_bytecode"]["wall_s"] <= 2.0})
+    m = (doc.get("sweep") or {}).get("milp1_terrain32")
+    if m:
+        out.append({"target": f"flysend sweep, MILP1 on terrain32, --jobs {m['jobs']}: >= 8 runs/s",
+                    "measured": f"{m['runs_per_s']:.1f} runs/s ({m['runs']} runs in {m['wall_s']:.1f} s)",
+                    "met": m["runs_per_s"] >= 8.0})
+    sw = doc.get("sweep") or {}
+    if sw.get("reproduction_estimate_min") is not None:
+        out.append({"target": "flysend reproduce --trials 50 on 2 cores: well under 10 min",
+                    "measured": f"~{sw['reproduction_estimate_min']} min estimated from the sweep's "
+                                f"{sw['runs_per_s']:.1f} runs/s over every framework",
+                    "met": sw["reproduction_estimate_min"] < 10.0})
+    if doc.get("quick"):  # too small to judge: pool start-up dominates, no large maps
+        for t in out:
+            t["met"] = None
+    return out
 
 
 # -- the report ---------------------------------------------------------------
@@ -337,20 +491,33 @@ def to_markdown(doc: dict) -> str:
         if p:
             lines.append(f"| {config} | " + " | ".join(_ms(p[k]) for k in PARTS) + " | "
                          + _ms(p["seeker_planning_per_call"]) + " |")
-    lines += ["", f"**Scaling** (ms per step, mean; generated terrains, MILP₁, "
-              f"{doc['plan']['scale_steps']} steps each)", "",
-              "| size | seekers | VoI maps | allocation | supporter step (p95) | seekers' planning | whole step |",
-              "|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += ["", f"**Scaling** (ms per step, mean over steps 2..{doc['plan']['scale_steps']}; generated "
+              f"terrains, MILP₁, in-process through the real frames; the first step, with every seeker's "
+              f"initial search, apart)", "",
+              "| side | seekers | planning | VoI | allocation | bookkeeping | whole step | first step |",
+              "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["scaling"]:
-        lines.append(f"| {r['size']} | {r['seekers']} | {_ms(r['voi'])} | {_ms(r['allocation'])} | "
-                     f"{_ms(r['supporter_step'])} ({_ms(r['supporter_step'], 'p95_ms')}) | "
-                     f"{_ms(r['seeker_planning'])} | {r['wall_ms_per_step']:.2f} |")
+        sp = r["split_ms"]
+        lines.append(f"| {r['size']} | {r['seekers']} | " + " | ".join(
+            "–" if sp[k] is None else f"{sp[k]:.2f}" for k in SCALE_PARTS) +
+            f" | {'–' if sp['first_step_ms'] is None else format(sp['first_step_ms'], '.0f')} |")
     s = doc["sweep"]
     lines += ["", f"**Sweep**: {s['runs']} runs ({', '.join(s['configs'])}; {s['runs_per_trial']} runs per trial) "
               f"plus the config team's, in {s['wall_s']:.1f} s on {s['jobs']} workers: {s['runs_per_s']:.2f} runs/s, "
               f"{s['trials_per_s']:.3f} trials/s ({s['how']}). "
               f"The full reproduction ({s['reproduction_runs']} runs) at this rate: "
-              f"~{s['reproduction_estimate_min']} min.", ""]
+              f"~{s['reproduction_estimate_min']} min."]
+    if s.get("milp1_terrain32"):
+        m = s["milp1_terrain32"]
+        lines[-1] += (f" MILP₁ alone on terrain32: {m['runs']} runs in {m['wall_s']:.1f} s = "
+                      f"{m['runs_per_s']:.2f} runs/s ({m['cpu_s']:.1f} s CPU in all processes).")
+    if doc.get("targets"):
+        lines += ["", "**Targets** (issue 12; the machine is shared, so wall times are upper bounds)", "",
+                  "| target | measured | met |", "|---|---|---|"]
+        for t in doc["targets"]:
+            met = {True: "yes", False: "**no**", None: "not measured"}[t["met"]]
+            lines.append(f"| {t['target']} | {t['measured'] or '–'} | {met} |")
+    lines.append("")
     return "\n".join(lines)
 
 

@@ -18,14 +18,11 @@ UNKNOWN = (0.4392156862745098, 0.5019607843137255, 0.5647058823529412)  # matplo
 OBSTACLE = (0.9568627450980393, 0.6431372549019608, 0.3764705882352941)  # "sandybrown"
 
 
-def _pyplot():
-    """matplotlib.pyplot on the Agg backend, imported on first use."""
-    import matplotlib
+def _figure(**kw):
+    """A bare matplotlib Figure (no pyplot, no GUI backend): PNG output goes through Agg."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(**kw)
 
 
 def _cell_squares(mask: np.ndarray) -> np.ndarray:
@@ -52,14 +49,14 @@ def draw_frames(rows: Sequence[tuple[str, object]], out_path: str | Path, *, phi
     the supporter transmitted edged in red, its start in magenta, its goal as a
     star and its path as a line. ``rows`` pairs a label with a RunResult.
     """
-    plt = _pyplot()
     from matplotlib.collections import PolyCollection
     from matplotlib.colors import to_rgb
     from matplotlib.patches import Rectangle
 
     n_rows = len(rows)
     n_cols = max(len(r.seekers) for _, r in rows)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.2 * n_cols, 3.2 * n_rows), squeeze=False)
+    fig = _figure(figsize=(3.2 * n_cols, 3.2 * n_rows))
+    axes = fig.subplots(n_rows, n_cols, squeeze=False)
     for i, (label, res) in enumerate(rows):
         for j in range(n_cols):
             ax = axes[i][j]
@@ -98,5 +95,8 @@ def save_figure(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
+    if getattr(fig.canvas, "manager", None) is not None:  # made by pyplot: let pyplot forget it
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
     return path
