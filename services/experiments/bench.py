@@ -84,19 +84,20 @@ class PartTimer:
     later one. Without a supporter (UI) every planning call is its own sample.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.clock = clock  # perf_counter (wall) or process_time (CPU: what a shared machine distorts less)
         self.steps: list[dict[str, float]] = []
         self.calls: dict[str, list[float]] = defaultdict(list)
         self._cur: dict[str, float] = defaultdict(float)
         self.walls: list[float] = []  # wall time of each step's interval, aligned with ``steps``
-        self._mark = time.perf_counter()
+        self._mark = clock()
 
     def add(self, part: str, dt: float) -> None:
         self._cur[part] += dt
         self.calls[part].append(dt)
 
     def end_step(self) -> None:
-        now = time.perf_counter()
+        now = self.clock()
         if self._cur:
             self.steps.append(dict(self._cur))
             self.walls.append(now - self._mark)
@@ -108,8 +109,8 @@ class PartTimer:
         if self._cur and self.steps:
             for k, v in self._cur.items():
                 self.steps[-1][k] = self.steps[-1].get(k, 0.0) + v
-            self.walls[-1] += time.perf_counter() - self._mark
-            self._mark = time.perf_counter()
+            self.walls[-1] += self.clock() - self._mark
+            self._mark = self.clock()
             self._cur = defaultdict(float)
         else:
             self.end_step()
@@ -119,7 +120,7 @@ class PartTimer:
 
 
 def _timed(fn: Callable, timer: PartTimer, part: str, *, step_boundary: bool = False) -> Callable:
-    clock = time.perf_counter
+    clock = timer.clock
 
     def wrapper(*a, **kw):
         if step_boundary:
@@ -257,7 +258,7 @@ def bench_scaling(plan: Plan, log: Callable[[str], None]) -> list[dict]:
         for r in plan.teams:
             sc = scaled_scenario(size, r, plan.scale_steps)
             gc.collect()
-            timer = PartTimer()
+            timer = PartTimer(time.process_time)  # CPU time: the machine is shared
             with instrumented(timer):
                 t0, c0 = time.perf_counter(), time.process_time()
                 res = run_one(sc, "milp1", sc.sim.budget_cells, sc.team, None, None, wire_log=False)
@@ -435,13 +436,13 @@ def targets(doc: dict) -> list[dict]:
     big = rows.get((256, 20))
     out.append({"target": "256x256, 20 seekers, MILP1: whole in-process step <= 40 ms",
                 "measured": None if big is None else
-                f"{big['split_ms']['whole']:.1f} ms (steps 2..{big['steps']}; "
-                f"{big['wall_ms_per_step']:.1f} ms with the first step)",
+                f"{big['split_ms']['whole']:.1f} ms CPU (steps 2..{big['steps']}; "
+                f"{big['cpu_ms_per_step']:.1f} ms with the first step; wall {big['wall_ms_per_step']:.1f} ms)",
                 "met": None if big is None else big["split_ms"]["whole"] <= 40.0})
     huge = rows.get((1024, 20))
     out.append({"target": "1024x1024, 20 seekers: a run completes",
                 "measured": None if huge is None else
-                f"{huge['steps']} steps at {huge['split_ms']['whole']:.0f} ms/step (first step "
+                f"{huge['steps']} steps at {huge['split_ms']['whole']:.0f} ms CPU/step (first step "
                 f"{huge['split_ms']['first_step_ms'] / 1e3:.1f} s); a whole run: see the README",
                 "met": None if huge is None else huge["steps"] == doc["plan"]["scale_steps"]})
     st = doc.get("startup") or {}
@@ -491,9 +492,10 @@ def to_markdown(doc: dict) -> str:
         if p:
             lines.append(f"| {config} | " + " | ".join(_ms(p[k]) for k in PARTS) + " | "
                          + _ms(p["seeker_planning_per_call"]) + " |")
-    lines += ["", f"**Scaling** (ms per step, mean over steps 2..{doc['plan']['scale_steps']}; generated "
+    lines += ["", f"**Scaling** (CPU ms per step, mean over steps 2..{doc['plan']['scale_steps']}; generated "
               f"terrains, MILP₁, in-process through the real frames; the first step, with every seeker's "
-              f"initial search, apart)", "",
+              f"initial search, apart; CPU time because other jobs share the cores, wall times are in "
+              f"bench.json)", "",
               "| side | seekers | planning | VoI | allocation | bookkeeping | whole step | first step |",
               "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in doc["scaling"]:
