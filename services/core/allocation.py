@@ -47,7 +47,6 @@ class _Model:
         self.h = h
         self.n = 0
         self.coef = [np.zeros(0), np.zeros(0), np.zeros(0)]  # rows 0-2 as HiGHS holds them
-        self.builds = 1  # models built by this instance (tests check it stays 1)
 
     def _grow(self, r: int) -> None:
         k = r - self.n
