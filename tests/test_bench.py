@@ -29,7 +29,7 @@ def _is_stats(d):
 def test_quick_bench_json_shape(quick):
     _, doc, _ = quick
     m = doc["machine"]
-    assert m["cores"] >= 1 and m["python"].startswith("3.") and m["numpy"] and m["compiled_astar"] is True
+    assert m["cores"] >= 1 and m["python"].startswith("3.") and m["numpy"] and m["compiled_astar"] is True and m["compiled_dstar"] is True
     assert doc["quick"] is True and doc["total_s"] > 0
     plan = doc["plan"]
     assert set(doc["frameworks"]) == set(plan["configs"]) == set(doc["step_parts"])

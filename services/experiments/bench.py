@@ -408,7 +408,7 @@ def machine_facts() -> dict:
             else None, "machine": platform.machine(), "processor": platform.processor() or None,
             "system": f"{platform.system()} {platform.release()}", "python": platform.python_version(),
             "numpy": numpy.__version__, "scipy": scipy.__version__, "highspy": highs,
-            "compiled_astar": planning._astar is not None}
+            "compiled_astar": planning._astar is not None, "compiled_dstar": planning._dstar is not None}
 
 
 def run_benchmarks(quick: bool = False, jobs: int | None = None, log: Callable[[str], None] | None = None) -> dict:
@@ -479,14 +479,16 @@ def to_markdown(doc: dict) -> str:
     m = doc["machine"]
     lines = [f"Measured with `flysend bench{' --quick' if doc['quick'] else ''}` on {m['cores']} cores "
              f"({m['machine']}, {m['system']}), Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, "
-             f"highspy {m['highspy']}; compiled A*: {'yes' if m['compiled_astar'] else 'NO'}.", "",
+             f"highspy {m['highspy']}; compiled planners: "
+             f"{'yes' if m['compiled_astar'] and m.get('compiled_dstar') else 'NO'}.", "",
              "**Wall time per run** (s: one trial of one framework, mean over trials; config budget, no wire log)", "",
              "| map | " + " | ".join(FRAMEWORKS) + " |", "|---|" + "---:|" * len(FRAMEWORKS)]
     for config, row in doc["frameworks"].items():
         lines.append(f"| {config} | " + " | ".join(f"{row[fw]['mean_s']:.3f}" for fw in FRAMEWORKS) + " |")
-    lines += ["", "**Per step** (ms, mean; MILP₁ runs above): supporter parts and all seekers' planning", "",
+    lines += ["", "**Per step** (ms, mean; MILP₁ runs above): supporter parts and all seekers' planning "
+              "(Seeker.plan: the incremental planner and eqs. 5-6)", "",
               "| map | VoI maps | allocation | selection | exploration | supporter step | seekers' planning "
-              "| one A* call |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "| one plan call |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for config, row in doc["step_parts"].items():
         p = row.get("milp1", {})
         if p:
