@@ -34,7 +34,7 @@ from .messages import (
     StepStatus,
     StepTick,
 )
-from .signing import NEW_STREAM_WINDOW, SigningConfig, signature
+from .signing import MAX_FUTURE, NEW_STREAM_WINDOW, SigningConfig, signature
 
 MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
@@ -74,6 +74,7 @@ REJECTION_REASONS = (
     "unsigned",        # signing on and the frame is unsigned
     "bad_signature",
     "replay",          # signature timestamp not newer than the stream's last, or stale
+    "future_timestamp",  # signature timestamp more than MAX_FUTURE ahead of the receiver's now
     "bad_payload",     # pymavlink could not unpack the payload
     "bad_part",        # part >= part_count, part_count 0 or inconsistent with earlier parts
     "duplicate_part",
@@ -388,8 +389,10 @@ class Decoder:
     ``map_size=(W, H)`` rejects cells, goals, way-points and patch windows
     outside the map, and more way-points in one request than the map has
     cells; ``max_waypoints`` caps them further. With ``signing``, unsigned,
-    wrongly signed and replayed frames are rejected; a frame's signing
-    timestamp is recorded only once the whole frame is accepted.
+    wrongly signed and replayed frames are rejected, and so are frames
+    timestamped more than ``signing.MAX_FUTURE`` (60 s) ahead of the
+    receiver's ``timestamp_fn()``; a frame's signing timestamp is recorded
+    only once the whole frame is accepted.
     """
 
     def __init__(
@@ -505,10 +508,12 @@ class Decoder:
             ts = int.from_bytes(frame[-12:-6], "little")
             key = (link_id, frame[5], frame[6])
             last = self._stream_ts.get(key)
-            if last is not None:
-                if ts <= last:
-                    raise _Reject("replay")
-            elif ts + NEW_STREAM_WINDOW < int(self.signing.timestamp_fn()):
+            if last is not None and ts <= last:
+                raise _Reject("replay")
+            now = int(self.signing.timestamp_fn())
+            if ts > now + MAX_FUTURE:
+                raise _Reject("future_timestamp")
+            if last is None and ts + NEW_STREAM_WINDOW < now:
                 raise _Reject("replay")
             commit_ts = (key, ts)
         try:

@@ -26,6 +26,10 @@ TICKS_PER_SECOND = 100_000
 """The signing timestamp counts 10-microsecond ticks."""
 NEW_STREAM_WINDOW = 6_000_000
 """A new stream is accepted if at most 60 s (in ticks) behind "now" (as pymavlink)."""
+MAX_FUTURE = 6_000_000
+"""A frame is rejected (``future_timestamp``) when its timestamp is more than 60 s (in ticks) ahead
+of the receiver's "now": accepted, it would become the stream's last timestamp, and every honest
+frame after it would look like a replay (pymavlink has no such bound)."""
 
 _HEX64 = re.compile(r"[0-9a-fA-F]{64}")
 
@@ -54,6 +58,24 @@ def load_signing_key(env: Mapping[str, str] = os.environ, key_file: str | os.Pat
         return parse_key(text, f"signing key file {path}")
     if ENV_VAR in env:
         return parse_key(env[ENV_VAR], ENV_VAR)
+    return None
+
+
+def verify_frame(key: bytes, frame: bytes | bytearray | memoryview) -> str | None:
+    """Why a whole MAVLink 2 frame fails the signature check with ``key`` (``unsigned``,
+    ``bad_signature``, ``truncated``), or None when it is signed with ``key``.
+
+    Checks the signature only (no CRC, no replay window): for a recorder that must not
+    log a forger's frames as the run's traffic."""
+    frame = bytes(frame)
+    if len(frame) < 10 or frame[0] != 0xFD:
+        return "truncated" if len(frame) < 10 else "bad_magic"
+    if not frame[2] & 0x01:
+        return "unsigned"
+    if len(frame) != 10 + frame[1] + 2 + 13:
+        return "truncated"
+    if signature(key, frame[:-6]) != frame[-6:]:
+        return "bad_signature"
     return None
 
 

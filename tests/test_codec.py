@@ -634,6 +634,21 @@ def test_a_new_stream_more_than_a_minute_old_is_a_replay():
     assert dec.feed(recent) == [StepTick(1)]
 
 
+def test_a_signed_frame_far_in_the_future_cannot_lock_out_the_stream():
+    """A validly signed frame 50 years ahead would become the stream's last timestamp and make every
+    honest frame after it a replay: frames more than MAX_FUTURE (60 s) ahead are refused."""
+    from protocol.signing import MAX_FUTURE
+
+    now = [timestamp_from_seconds(10 * 365 * 86400)]
+    enc, dec = signed_pair(now)
+    ahead = Codec(flysend, 3, 1, cell_codec=CC17,
+                  signing=SigningConfig(KEY, 2, lambda: now[0] + timestamp_from_seconds(50 * 365.25 * 86400)))
+    assert dec.feed(ahead.encode(StepTick(9))[0]) == [] and dec.rejections == {"future_timestamp": 1}
+    assert dec.feed(enc.encode(StepTick(1))[0]) == [StepTick(1)]  # the honest stream goes on
+    edge = Codec(flysend, 5, 1, cell_codec=CC17, signing=SigningConfig(KEY, 2, lambda: now[0] + MAX_FUTURE))
+    assert dec.feed(edge.encode(StepTick(2))[0]) == [StepTick(2)]  # exactly 60 s ahead is still accepted
+
+
 def test_semantically_rejected_signed_frame_does_not_advance_the_stream():
     now = [1_000_000]
     sc = SigningConfig(KEY, 0, lambda: now[0])
