@@ -1,6 +1,6 @@
 """A UDP MAVLink endpoint named by a mavutil-style URL.
 
-``udpin:HOST:PORT`` binds HOST:PORT and answers every peer that has sent to it
+``udpin:HOST:PORT`` binds HOST:PORT and answers every peer that has sent it a valid frame
 (port 0 binds a free port: read :attr:`UdpEndpoint.url` for the real one);
 ``udpout:HOST:PORT`` sends to HOST:PORT from a free local port and hears the
 answers. One datagram carries one or more whole MAVLink frames. Hosts are
@@ -17,7 +17,7 @@ from protocol.errors import UserError
 
 MAX_DATAGRAM = 65535
 MAX_PEERS = 16
-"""udpin: peers answered at most; a new one replaces the one heard from longest ago."""
+"""udpin: peers answered at most; a new one replaces the one accepted from longest ago."""
 
 
 @dataclass(frozen=True)
@@ -59,8 +59,8 @@ def parse_udp_url(url: str, *, allow_any_interface: bool = False) -> UdpUrl:
 class UdpEndpoint:
     """One UDP socket speaking to the peer(s) of one link URL.
 
-    A ``udpin`` endpoint answers the ``max_peers`` peers heard from most
-    recently: a flood of datagrams from spoofed or ever-new source ports cannot
+    A ``udpin`` endpoint answers the ``max_peers`` peers that most recently sent
+    a frame its owner accepted (:meth:`add_peer`): a flood of datagrams from spoofed or ever-new source ports cannot
     grow the list (nor the traffic every broadcast sends) without bound.
     """
 
@@ -95,7 +95,7 @@ class UdpEndpoint:
         return self.sock.fileno()
 
     def send(self, data: bytes) -> None:
-        """Send one datagram to every known peer (udpin: those heard from so far)."""
+        """Send one datagram to every known peer (udpin: those :meth:`add_peer` registered)."""
         for peer in self.peers:
             try:
                 self.sock.sendto(data, peer)
@@ -114,12 +114,21 @@ class UdpEndpoint:
             data, addr = self.sock.recvfrom(MAX_DATAGRAM)
         except (BlockingIOError, ConnectionRefusedError, InterruptedError):
             return None
-        if self.spec.mode == "udpin" and (not self.peers or self.peers[-1] != addr):
-            if addr in self.peers:
-                self.peers.remove(addr)
-            self.peers.append(addr)  # most recent last
-            del self.peers[:-self.max_peers]
         return data, addr
+
+    def add_peer(self, addr: tuple[str, int]) -> None:
+        """Answer ``addr`` from now on (udpin; udpout keeps its one destination).
+
+        Call it only once a datagram from ``addr`` held a frame that passed every
+        check (CRC, signature, replay): :meth:`recv` registers nobody, so junk or
+        unsigned datagrams from ever-new ports cannot evict a real peer.
+        """
+        if self.spec.mode != "udpin" or (self.peers and self.peers[-1] == addr):
+            return
+        if addr in self.peers:
+            self.peers.remove(addr)
+        self.peers.append(addr)  # most recent last
+        del self.peers[:-self.max_peers]
 
     def wait(self, timeout_s: float) -> bool:
         """Whether a datagram is ready within ``timeout_s`` seconds."""

@@ -84,7 +84,10 @@ def serve(vehicle, framer, endpoints: list[UdpEndpoint], kind: str, persist: _Pe
                 e = socks[fd]
                 while (got := e.recv()) is not None:
                     data, addr = got
+                    accepted = framer.decoder.accepted
                     replies = framer.feed(data, time.monotonic())
+                    if framer.decoder.accepted > accepted:  # a peer only once a frame passed every check
+                        e.add_peer(addr)
                     # Saved before answering: what a companion has seen is in the checkpoint.
                     for f in persist.after_input(framer, bool(endpoints[0].peers)) if persist is not None else ():
                         for other in endpoints:

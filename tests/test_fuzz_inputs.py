@@ -534,7 +534,9 @@ def test_a_udpin_link_answers_a_bounded_number_of_peers():
     try:
         for s in [*senders, senders[1]]:  # senders[1] again: it becomes the newest
             s.sendto(b"x", ("127.0.0.1", ep.local_port))
-            assert ep.wait(5) and ep.recv() is not None
+            assert ep.wait(5)
+            _data, addr = ep.recv()
+            ep.add_peer(addr)  # what the SITL does once a frame from addr passed every check
         assert ep.peers == [s.getsockname() for s in (senders[4], senders[5], senders[1])]
         ep.send(b"hello")
         for s in (senders[4], senders[5], senders[1]):
