@@ -11,14 +11,18 @@ SUPPORTER_AGENT = 0
 """Agent number of the supporter (seekers are 1..r as in the paper)."""
 AUTOPILOT_COMPID = 1
 COMPANION_COMPID = 191
+MAX_SEEKERS = 200
+"""Seekers one run can have: agent k has sysid 1 + k, below the clock's 250 (the dialect's limit)."""
+MAX_MAP_SIDE = 65535
+"""Cells per map side at most: the dialect carries cell coordinates as uint16."""
 CLOCK_SYSID = 250
 """The lockstep clock / launcher (a ground-side system)."""
 
 
 def agent_sysid(agent: int) -> int:
     """System id of agent ``agent`` (0 = supporter, k = seeker k)."""
-    if not 0 <= agent <= 200:
-        raise ValueError(f"agent {agent} outside 0..200")
+    if not 0 <= agent <= MAX_SEEKERS:
+        raise ValueError(f"agent {agent} outside 0..{MAX_SEEKERS}")
     return 1 + agent
 
 

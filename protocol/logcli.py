@@ -131,6 +131,7 @@ def summarize(contents: LogContents, header_fn: HeaderFn | None = None) -> dict:
     return {
         "file": contents.path,
         "complete": contents.complete,
+        "skipped": list(getattr(contents, "skipped", [])),
         "metadata": dict(md),
         "b0_bits": b0_bits,
         "budget_bits": budget_bits,
@@ -162,9 +163,11 @@ def format_summary(s: dict) -> str:
         lines.append("  file: complete (finished by its writer)")
     else:
         lines.append(
-            "  file: INCOMPLETE (writer killed or still running): read every complete chunk; "
-            "the step in progress when it stopped may be missing"
+            "  file: INCOMPLETE (writer killed, still running or damaged): read every chunk that passes "
+            "its CRC; the step in progress when it stopped may be missing"
         )
+    for what in s.get("skipped", []):
+        lines.append(f"  skipped: {what}")
     md = s["metadata"]
     if md:
         lines.append("  run: " + ", ".join(f"{k}={v}" for k, v in md.items()))
@@ -215,7 +218,16 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _refuse_input_as_output(src: str, out: str, what: str) -> None:
+    """UserError when ``out`` is ``src`` itself (same path, a link to it, or a hard link)."""
+    import os
+
+    if os.path.exists(out) and os.path.exists(src) and os.path.samefile(src, out):
+        raise UserError(f"{what}: output {out} is the input file; give another name")
+
+
 def _cmd_export_tlog(args: argparse.Namespace) -> int:
+    _refuse_input_as_output(args.file, args.out, "export-tlog")
     contents = read_log(args.file)
     n = export_tlog(contents.records, args.out)
     note = "" if contents.complete else " (input incomplete: complete chunks only)"
@@ -235,6 +247,8 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     n = recover(args.file, out)
     note = " (the input was already complete)" if contents.complete else ""
     print(f"recovered {n} messages from {args.file} into {out}{note}")
+    for what in contents.skipped:
+        print(f"  skipped: {what}")
     return 0
 
 

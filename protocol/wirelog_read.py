@@ -2,9 +2,10 @@
 
 A finished file (summary and footer present) is read with the normal seeking
 MCAP reader. A file whose writer died (SIGKILL, power loss) has no footer: it
-is read front to back with ``mcap.reader.NonSeekingReader(f)`` in file order
-(``log_time_order=False``; sorting would need the whole, intact file), keeping
-every complete chunk and stopping at the first torn record. Since
+is read front to back, record by record, in file order, keeping every chunk
+that passes its CRC and parses, skipping (and listing in ``skipped``) every one
+that does not, and finding the next whole chunk after garbage or a length that
+runs past the end of the file. Since
 :meth:`protocol.wirelog.WireLogWriter.end_step` flushes a chunk per step, that
 loses at most the step in progress.
 
@@ -13,16 +14,21 @@ The step of each message is its MCAP ``sequence`` field (see
 """
 from __future__ import annotations
 
+import io
 import os
 import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import zstandard
-from mcap.exceptions import InvalidMagic, McapError
-from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import Channel, Message, Schema
+from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from protocol.errors import UserError
@@ -75,6 +81,8 @@ class LogContents:
     channels: dict[str, ChannelInfo]
     records: list[Record]
     complete: bool
+    skipped: list[str] = field(default_factory=list)
+    """What could not be read (one line each: a damaged chunk, a garbage stretch); empty when none."""
 
     def __iter__(self) -> Iterator[Record]:
         return iter(self.records)
@@ -87,6 +95,7 @@ class _Scan:
     messages: list[Message]
     metadata: list[tuple[str, dict[str, str]]]
     complete: bool
+    skipped: list[str] = field(default_factory=list)
 
 
 def _check_file(path: str) -> None:
@@ -126,30 +135,121 @@ def _scan_finished(path: str) -> _Scan | None:
     return _Scan(schemas, channels, messages, metadata, complete=True)
 
 
+MAX_CHUNK_BYTES = 1 << 30
+"""A chunk decompresses to at most this many bytes, whatever its header claims (flysend writes one
+chunk per step: kilobytes)."""
+_OPCODES = {int(o) for o in Opcode}
+
+
+def _chunk_records(body: bytes) -> list:
+    """The schema, channel and message records of one chunk record's body; raises on any damage.
+
+    Decompresses at most MAX_CHUNK_BYTES (a header claiming 2**40 bytes costs nothing) and checks
+    the chunk's CRC (when it has one) before parsing anything inside it."""
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+    if chunk.compression == "zstd":
+        limit = min(chunk.uncompressed_size, MAX_CHUNK_BYTES)
+        dobj = zstandard.ZstdDecompressor().decompressobj()
+        data = dobj.decompress(chunk.data)
+        if len(data) > limit:
+            raise ValueError(f"chunk decompresses to more than {limit} bytes")
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"chunk compression {chunk.compression!r} is not supported")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    if len(data) != chunk.uncompressed_size:
+        if chunk.uncompressed_crc == 0:
+            raise ValueError("chunk size differs from its header and there is no CRC to vouch for it")
+        # The CRC vouches for the bytes: only the size field is wrong; keep what is there.
+    return breakup_chunk(Chunk(compression="", data=data, message_end_time=chunk.message_end_time,
+                               message_start_time=chunk.message_start_time, uncompressed_crc=0,
+                               uncompressed_size=len(data)))
+
+
+def _resync(data: bytes, start: int) -> int | None:
+    """Offset of the next chunk record at or after ``start`` that reads back whole (CRC and all)."""
+    i = data.find(b"\x06", start)
+    while i >= 0:
+        if i + 9 <= len(data):
+            length = int.from_bytes(data[i + 1:i + 9], "little")
+            if 36 <= length <= len(data) - i - 9:
+                try:
+                    _chunk_records(data[i + 9:i + 9 + length])
+                    return i
+                except Exception:  # not a chunk after all: keep looking
+                    pass
+        i = data.find(b"\x06", i + 1)
+    return None
+
+
 def _scan_killed(path: str) -> _Scan:
-    """Read every complete record of a file whose writer did not finish it."""
-    metadata: list[tuple[str, dict[str, str]]] = []
+    """Every record of a damaged or unfinished file that reads back whole, in file order.
+
+    Walks the records itself: a chunk that fails its CRC or does not parse is skipped (and said
+    so in ``skipped``) and the walk goes on after it; a record whose length runs past the end
+    of the file (garbage, or a torn tail) is skipped by looking for the next whole chunk."""
     with open(path, "rb") as f:
-        try:
-            for m in NonSeekingReader(f).iter_metadata():
-                metadata.append((m.name, dict(m.metadata)))
-        except _TORN:
-            pass
+        data = f.read()
+    metadata: list[tuple[str, dict[str, str]]] = []
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     messages: list[Message] = []
-    with open(path, "rb") as f:
+    skipped: list[str] = []
+    orphans = 0
+    pos = len(MCAP_MAGIC)
+
+    def take(records) -> None:
+        nonlocal orphans
+        for r in records:
+            if isinstance(r, Schema):
+                schemas.setdefault(r.id, r)
+            elif isinstance(r, Channel):
+                channels.setdefault(r.id, r)
+            elif isinstance(r, Message):
+                if r.channel_id in channels:
+                    messages.append(r)
+                else:
+                    orphans += 1
+
+    while pos + 9 <= len(data):
+        op = data[pos]
+        length = int.from_bytes(data[pos + 1:pos + 9], "little")
+        end = pos + 9 + length
+        if op not in _OPCODES or end > len(data):
+            nxt = _resync(data, pos + 1)
+            what = "unknown record" if op not in _OPCODES else f"record claiming {length} bytes"
+            gone = (len(data) if nxt is None else nxt) - pos
+            if nxt is not None or gone > 0:
+                skipped.append(f"{what} at byte {pos} ({gone} bytes skipped)")
+            if nxt is None:
+                break
+            pos = nxt
+            continue
+        body = data[pos + 9:end]
         try:
-            for schema, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
-                channels.setdefault(channel.id, channel)
-                if schema is not None:
-                    schemas.setdefault(schema.id, schema)
-                messages.append(message)
-        except InvalidMagic as exc:
-            raise UserError(f"wire log {path}: not an MCAP file ({exc})") from None
-        except _TORN:
-            pass
-    return _Scan(schemas, channels, messages, metadata, complete=False)
+            if op == Opcode.CHUNK:
+                take(_chunk_records(body))
+            elif op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
+                stream = ReadDataStream(io.BytesIO(body))
+                rec = (Schema.read(stream) if op == Opcode.SCHEMA else Channel.read(stream) if op == Opcode.CHANNEL
+                       else Message.read(stream, length))
+                take([rec])
+            elif op == Opcode.METADATA:
+                m = Metadata.read(ReadDataStream(io.BytesIO(body)))
+                metadata.append((m.name, dict(m.metadata)))
+            elif op == Opcode.FOOTER:
+                break
+        except Exception as exc:  # a damaged record: skip it, keep going
+            kind = Opcode(op).name.lower()
+            skipped.append(f"{kind} at byte {pos} ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})")
+        pos = end
+    if orphans:
+        skipped.append(f"{orphans} messages of channels whose declaration was lost")
+    scan = _Scan(schemas, channels, messages, metadata, complete=False)
+    scan.skipped = skipped
+    return scan
 
 
 def _scan(path: str | os.PathLike) -> _Scan:
@@ -191,6 +291,7 @@ def read_log(path: str | os.PathLike) -> LogContents:
         channels={c.topic: c for c in channels_by_id.values()},
         records=records,
         complete=scan.complete,
+        skipped=list(scan.skipped),
     )
 
 
@@ -204,6 +305,9 @@ def recover(path: str | os.PathLike, out_path: str | os.PathLike) -> int:
     if os.path.exists(out_path) and os.path.samefile(path, out_path):
         raise UserError(f"recover: output {out_path} is the input file")
     scan = _scan(path)
+    if not scan.complete and not (scan.messages or scan.metadata or scan.channels):
+        raise UserError(f"recover: {path}: no readable record after the MCAP magic"
+                        + (f" ({scan.skipped[0]})" if scan.skipped else ""))
     try:
         out = open(out_path, "wb")
     except OSError as exc:

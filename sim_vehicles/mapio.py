@@ -92,6 +92,10 @@ _PNM_INT = re.compile(rb"\d+")
 _PNM_MAGIC = {b"P2": (1, False), b"P3": (3, False), b"P5": (1, True), b"P6": (3, True)}
 
 
+MAX_IMAGE_PIXELS = 100_000_000
+"""Pixels a map image may have (10000 x 10000): a decompression bomb is refused before it is decoded."""
+
+
 class _ImageError(Exception):
     """A problem with the image bytes; wrapped with the YAML and field names."""
 
@@ -117,6 +121,8 @@ def _read_pnm(data: bytes) -> tuple[np.ndarray, int]:
     width, height, maxval = header
     if width <= 0 or height <= 0:
         raise _ImageError(f"bad PGM header: size {width}x{height}")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise _ImageError(f"{width}x{height} pixels is more than the {MAX_IMAGE_PIXELS} allowed")
     if not 0 < maxval < 65536:
         raise _ImageError(f"bad PGM header: maxval {maxval} not in 1..65535")
     count = width * height * channels
@@ -145,12 +151,12 @@ def _read_pnm(data: bytes) -> tuple[np.ndarray, int]:
 
 def _read_image(path: Path, yaml_path: Path) -> tuple[np.ndarray, np.ndarray | None, int]:
     """Returns (colour (H, W, C) ints, alpha (H, W) ints or None, maxval)."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise _err(yaml_path, "image", f"image file {path} does not exist") from None
-    except OSError as exc:
-        raise _err(yaml_path, "image", f"cannot read {path}: {exc.strerror or exc}") from None
+    from protocol.safeio import MAX_IMAGE_BYTES, InputFileError, read_regular_file
+
+    try:  # a regular file of at most MAX_IMAGE_BYTES: never /dev/zero, a FIFO or a directory
+        data = read_regular_file(path, MAX_IMAGE_BYTES)
+    except InputFileError as exc:
+        raise _err(yaml_path, "image", f"image file {path} {exc}") from None
     try:
         return _decode_image(data)
     except _ImageError as exc:
@@ -167,6 +173,8 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, np.ndarray | None, int]:
         raise _ImageError("only PGM/PPM can be read without Pillow") from None
     try:
         with Image.open(io.BytesIO(data)) as img:
+            if img.width * img.height > MAX_IMAGE_PIXELS:
+                raise _ImageError(f"{img.width}x{img.height} pixels is more than the {MAX_IMAGE_PIXELS} allowed")
             img.load()
             mode = img.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
@@ -180,7 +188,11 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, np.ndarray | None, int]:
             elif mode not in ("L", "LA", "RGB", "RGBA"):
                 img = img.convert("RGBA" if "A" in mode else "RGB")
             arr = np.asarray(img, dtype=np.int64)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except UnidentifiedImageError:
+        raise _ImageError("unreadable or corrupt image (not a PGM, PPM, PNG or other format Pillow reads)") from None
+    except Image.DecompressionBombError as exc:
+        raise _ImageError(f"too many pixels ({exc})") from None
+    except (OSError, ValueError, SyntaxError) as exc:
         raise _ImageError(f"unreadable or corrupt image ({exc})") from None
     if arr.ndim == 2:
         arr = arr[:, :, None]
@@ -240,14 +252,16 @@ def pixels_to_occupancy(
 def load_map(yaml_path: str | os.PathLike) -> GridMap:
     """Read a ROS map_server YAML and its image into a :class:`GridMap`."""
     path = Path(yaml_path)
+    from protocol.safeio import InputFileError, read_text_file, safe_load_yaml
+
+    try:  # a regular file of at most 1 MiB of UTF-8
+        text = read_text_file(path)
+    except InputFileError as exc:
+        if str(exc) == "does not exist":
+            raise _err(path, None, "map YAML file does not exist") from None
+        raise _err(path, None, f"cannot read map YAML: it {exc}") from None
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise _err(path, None, "map YAML file does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _err(path, None, f"cannot read map YAML: {exc}") from None
-    try:
-        doc = yaml.safe_load(text)
+        doc = safe_load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""

@@ -364,7 +364,9 @@ def test_the_lockstep_link_works_signed_end_to_end(sitls, scenario):
     try:
         with pytest.raises(VehicleLinkError):
             wrong.connect(1)
-        assert wrong.rejections["bad_signature"] > 0 and wrong.accepted == 0
+        # The SITL never even answers it: a peer is registered only once one of its frames passed every
+        # check (protocol/udp.py), so it hears nothing at all, trusted or not.
+        assert wrong.accepted == 0 and sum(wrong.rejections.values()) == 0
     finally:
         wrong.close()
     counters = sitls.stop()

@@ -82,3 +82,209 @@ def test_unsigned_junk_from_many_ports_does_not_evict_the_signed_companion():
         companion.close()
         for s in junk:
             s.close()
+
+
+# -- findings 6 and 9: files and flags: one-line errors, nothing written, nothing lost -----------
+
+from services.commands.cli import main  # noqa: E402
+
+PAPER = str(ROOT / "configs" / "terrain32.yaml")
+
+
+def _fails(capsys, argv, needle: str) -> str:
+    t0 = time.monotonic()
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert needle in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert time.monotonic() - t0 < 10, "a bad input must fail fast"
+    return err
+
+
+def _run_argv(out, *extra):
+    return ["run", "--config", PAPER, "--framework", "milp1", "--budget-cells", "9", "--out", str(out), *extra]
+
+
+def test_a_non_empty_out_is_refused_unless_force_and_replaced_whole(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(_run_argv(out)) == 0
+    first = (out / "result.json").read_bytes()
+    (out / "mine.txt").write_text("keep me")
+    _fails(capsys, _run_argv(out), "is not empty")
+    assert (out / "result.json").read_bytes() == first and (out / "mine.txt").exists()  # nothing lost
+    assert main(_run_argv(out, "--force")) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["arrays.npz", "frames.png", "result.json", "wire.mcap"]
+    assert [p.name for p in tmp_path.iterdir()] == ["o"]  # no temporary sibling left
+
+
+def test_a_run_that_fails_midway_leaves_the_earlier_run_whole(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "o"
+    assert main(_run_argv(out)) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    import services.commands.cmd_run as cmd_run
+
+    def boom(*a, **k):  # the drawing step dies after result.json and wire.mcap were written
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("services.experiments.figures.draw_frames", boom)
+    assert main(_run_argv(out, "--force")) == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["o"]
+    assert cmd_run.staged_out  # (the mechanism under test)
+
+
+def test_out_that_is_a_file(tmp_path, capsys):
+    f = tmp_path / "f"
+    f.write_text("x")
+    _fails(capsys, _run_argv(f), "is a file")
+    assert f.read_text() == "x"
+
+
+@pytest.mark.parametrize("make, needle", [
+    (lambda p: p.mkdir(), "is a directory"),
+    (lambda p: p.write_bytes(b"map: \xff\xfe\n"), "not UTF-8"),
+    (lambda p: p.write_text("name: x\n" + "#" * (1 << 20)), "bytes allowed"),
+    (lambda p: os.mkfifo(p), "not a regular file"),
+    (lambda p: p.write_text("map: maps/terrain32.yaml\nparams:\n  a: &a [1,1,1,1,1,1,1,1,1,1]\n"
+                            + "".join(f"  {c}: &{c} [{', '.join(['*' + p_] * 10)}]\n"
+                                      for p_, c in zip("abcdefgh", "bcdefghi"))), "alias bomb"),
+])
+def test_bad_config_files_fail_fast_in_one_line(tmp_path, capsys, make, needle):
+    cfg = tmp_path / "c.yaml"
+    make(cfg)
+    _fails(capsys, ["run", "--config", str(cfg), "--framework", "ui", "--out", str(tmp_path / "o")], needle)
+    assert not (tmp_path / "o").exists()
+
+
+def _config_with(tmp_path, *, seekers: int = 1, width: int = 8, image: str | None = None) -> Path:
+    from sim_vehicles.mapio import GridMap, save_map
+
+    import numpy as np
+
+    save_map(GridMap(np.zeros((2, width), dtype=np.int16)), tmp_path / "m.yaml")
+    if image is not None:
+        text = (tmp_path / "m.yaml").read_text().splitlines()
+        (tmp_path / "m.yaml").write_text("\n".join(f"image: {image}" if ln.startswith("image:") else ln
+                                                   for ln in text) + "\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("map: m.yaml\nparams: {n_h: 1, n_s: 1}\nteam:\n  supporter: [1, 1]\n  seekers:\n"
+                   + "    - {start: [1, 1], goal: [2, 2]}\n" * seekers)
+    return cfg
+
+
+@pytest.mark.parametrize("kw, needle", [
+    ({"seekers": 201}, "201 seekers; at most 200"),
+    ({"width": 65536}, "at most 65535 cells a side"),
+    ({"image": "/dev/zero"}, "not a regular file"),
+    ({"image": "fifo.pgm"}, "not a regular file"),
+    ({"image": "bomb.png"}, "too many pixels"),  # PIL's DecompressionBombError, caught
+    ({"image": "big.png"}, "pixels is more than the 100000000 allowed"),
+    ({"image": "junk.png"}, "unreadable or corrupt image"),
+])
+def test_bad_teams_maps_and_images_are_refused_before_anything_is_written(tmp_path, capsys, kw, needle):
+    import struct
+    import zlib
+
+    os.mkfifo(tmp_path / "fifo.pgm")
+    for name, side in (("bomb.png", 20000), ("big.png", 12000)):  # 400 and 144 Mpx claimed in 70 bytes
+        ihdr = struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0)
+        (tmp_path / name).write_bytes(b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr
+                                      + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+                                      + struct.pack(">I", 0) + b"IDAT" + struct.pack(">I", zlib.crc32(b"IDAT")))
+    (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    cfg = _config_with(tmp_path, **kw)
+    err = _fails(capsys, ["run", "--config", str(cfg), "--framework", "ui", "--out", str(tmp_path / "o")], needle)
+    assert "BytesIO" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_flags_that_would_be_silently_ignored_or_useless_are_errors(tmp_path, capsys):
+    _fails(capsys, _run_argv(tmp_path / "o")[:-4] + ["--budget-bits", "3", "--out", str(tmp_path / "o")],
+           "less than one cell (b0 = 17")
+    _fails(capsys, _run_argv(tmp_path / "o", "--seed", "5"), "--seed: seeds the random teams of --trial")
+    assert not (tmp_path / "o").exists()
+    assert main(_run_argv(tmp_path / "o", "--seed", "5", "--trial", "1")) in (0, 1)
+
+
+def test_export_tlog_refuses_to_overwrite_its_input(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(_run_argv(out)) == 0
+    log = out / "wire.mcap"
+    before = log.read_bytes()
+    _fails(capsys, ["log", "export-tlog", str(log), str(log)], "is the input file")
+    os.link(log, tmp_path / "hard.mcap")
+    _fails(capsys, ["log", "export-tlog", str(log), str(tmp_path / "hard.mcap")], "is the input file")
+    assert log.read_bytes() == before
+
+
+# -- finding 7: log recovery skips what is damaged and goes on ---------------------------------
+
+def _records(blob: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of every top-level MCAP record of an intact file."""
+    out, pos = [], 8
+    while pos + 9 <= len(blob) - 8:
+        op, length = blob[pos], int.from_bytes(blob[pos + 1:pos + 9], "little")
+        out.append((pos, op, length))
+        pos += 9 + length
+    return out
+
+
+@pytest.fixture(scope="module")
+def many_chunks(tmp_path_factory):
+    """A wire log of 40 steps (one chunk each), killed before its summary, and its messages."""
+    from protocol.wirelog import WireLogWriter
+    from protocol.wirelog_read import read_log
+
+    path = tmp_path_factory.mktemp("log") / "run.mcap"
+    w = WireLogWriter(path, metadata={"map": "x", "b0_bits": 17, "budget_bits": 100, "period_steps": 1,
+                                      "framework": "milp1", "run_id": "run", "version": "0"})
+    for step in range(40):
+        for i in range(3):
+            w.log_frame(f"flysend/run/seeker/{1 + i}/request", bytes([0xFD, step, i]) * 20, step * 10**9 + i, step)
+        w.end_step(step)
+    blob = path.read_bytes()  # no finish(): as a SIGKILL leaves it
+    return blob, read_log(path).records
+
+
+def test_recover_skips_a_chunk_that_fails_its_crc_and_keeps_the_rest(tmp_path, capsys, many_chunks):
+    from protocol.wirelog_read import read_log
+
+    blob, records = many_chunks
+    chunks = [(o, n) for o, op, n in _records(blob) if op == 0x06]
+    assert len(chunks) >= 30
+    bad = bytearray(blob)
+    off, n = chunks[10]
+    bad[off + 9 + n - 5] ^= 0xFF  # inside the compressed bytes of the 11th chunk
+    off2, _ = chunks[20]
+    bad[off2 + 1:off2 + 9] = (1 << 40).to_bytes(8, "little")  # a length claiming 2**40 bytes
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(bad))
+    rc = main(["log", "recover", str(src), "-o", str(tmp_path / "fixed.mcap")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "skipped:" in out, out
+    got = read_log(tmp_path / "fixed.mcap").records
+    lost = {r.step for r in records} - {r.step for r in got}
+    assert lost == {10, 20} and len(got) == len(records) - 6, (lost, len(got))
+    assert [r for r in records if r.step not in lost] == got
+
+
+def test_a_chunk_claiming_2_to_the_40_bytes_uncompressed_recovers_what_is_there(tmp_path, many_chunks):
+    """The chunk's own uncompressed_size says 2**40: decompressing is capped, the CRC vouches for the data."""
+    from protocol.wirelog_read import read_log
+
+    blob, records = many_chunks
+    off, _n = next((o, n) for o, op, n in _records(blob) if op == 0x06)
+    bad = bytearray(blob)
+    bad[off + 9 + 16:off + 9 + 24] = (1 << 40).to_bytes(8, "little")  # uncompressed_size
+    src = tmp_path / "big.mcap"
+    src.write_bytes(bytes(bad))
+    t0 = time.monotonic()
+    assert read_log(src).records == records
+    assert time.monotonic() - t0 < 10
+
+
+def test_magic_then_garbage_exits_non_zero(tmp_path, capsys):
+    src = tmp_path / "g.mcap"
+    src.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)
+    _fails(capsys, ["log", "recover", str(src)], "no readable record")
+    assert not (tmp_path / "g.recovered.mcap").exists()

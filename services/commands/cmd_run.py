@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+from contextlib import contextmanager
 from pathlib import Path
 
 from protocol.errors import UserError
@@ -14,14 +16,51 @@ def cmd_run(args: argparse.Namespace) -> int:
     from services.experiments.figures import draw_frames
     from services.experiments.tables import table1
 
-    sc, team, budget = resolve_scenario(args)
+    sc, team, budget = resolve_scenario(args)  # every check before anything is written
     out = Path(args.out)
-    res = run_one(sc, args.framework, budget, team, args.trial, out)
     label = FRAMEWORK_LABELS[args.framework]
-    fig = draw_frames([(label, res)], out / "frames.png", phi_obs=sc.params.phi_obs, phi_max=sc.params.phi_max)
+    with staged_out(out, getattr(args, "force", False)) as tmp:
+        res = run_one(sc, args.framework, budget, team, args.trial, tmp)
+        draw_frames([(label, res)], tmp / "frames.png", phi_obs=sc.params.phi_obs, phi_max=sc.params.phi_max)
     print(table1([(label, res)]))
-    print(f"result: {out / 'result.json'}  frames: {fig}")
+    print(f"result: {out / 'result.json'}  frames: {out / 'frames.png'}")
     return 0 if res.all_reached else 1
+
+
+def check_out(out: Path, force: bool) -> None:
+    """``--out`` must be a directory that is absent or empty, or ``force`` (UserError otherwise)."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file, not a directory")
+    if out.is_dir() and not force and any(out.iterdir()):
+        raise UserError(f"--out {out}: is not empty (an earlier run?); pass --force to replace it")
+
+
+@contextmanager
+def staged_out(out: Path, force: bool):
+    """A temporary sibling folder of ``out`` to write a run into, renamed to ``out`` once complete.
+
+    A run that fails or is killed never leaves ``out`` half old, half new: the earlier
+    run stays whole until the new one replaces it (a killed run leaves only a hidden
+    ``.NAME.*.partial`` sibling, removed here on a Python exception).
+    """
+    import shutil
+    import tempfile
+
+    check_out(out, force)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+        os.replace(out, old / "run")
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -81,7 +120,8 @@ def _launch(args: argparse.Namespace, framework: str, budget: int, out: Path) ->
 def register(sub) -> None:
     p = sub.add_parser("run", help="run one scenario in-process and write result.json")
     add_scenario_args(p)
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help="output directory (absent or empty, unless --force)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out (only once the new run is complete)")
     p.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="the default scenario under UI, FI1 and MILP1, as the paper's Table 1")

@@ -60,10 +60,17 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
 
 def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     """(scenario, team, budget_cells) from the shared arguments."""
+    from protocol.errors import UserError
+
+    if getattr(args, "seed", None) is not None and args.trial is None:
+        raise UserError("--seed: seeds the random teams of --trial; give --trial K too (or drop --seed)")
     sc = load_config(args.config, args.map, validate_team=args.trial is None)
     b0 = scenario_b0(sc)
     if args.budget_bits is not None:
         budget = args.budget_bits // b0
+        if args.budget_bits and not budget:
+            raise UserError(f"--budget-bits {args.budget_bits}: less than one cell (b0 = {b0} bits on this map), "
+                            f"so no map data could ever be sent; give at least {b0} (or 0 on purpose)")
     elif args.budget_cells is not None:
         budget = args.budget_cells
     else:

@@ -63,7 +63,8 @@ class Params:
 
     def validate(self) -> "Params":
         def bad(name: str, why: str) -> ConfigError:
-            return ConfigError(f"params.{name}: {why} (got {getattr(self, name)!r})")
+            got = repr(getattr(self, name))
+            return ConfigError(f"params.{name}: {why} (got {got if len(got) <= 60 else got[:57] + '...'})")
 
         for name in ("phi_min", "phi_max", "phi_obs", "phi_u", "m", "n_s", "n_h", "T", "ack_timeout",
                      "silence_steps", "request_max_age"):

@@ -23,6 +23,8 @@ import numpy as np
 import yaml
 
 from protocol.errors import ConfigError, UserError
+from protocol.ids import MAX_MAP_SIDE, MAX_SEEKERS
+from protocol.safeio import short_repr
 from services.core.params import Params
 from services.core.scenario import Scenario, SimSettings, Team
 
@@ -32,7 +34,7 @@ SIM_KEYS = {"max_steps", "budget_cells", "trial_min_distance", "seed"}
 def _cell(value: Any, where: str) -> tuple[int, int]:
     if (not isinstance(value, (list, tuple)) or len(value) != 2
             or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-        raise ConfigError(f"{where}: must be a pair of integers [x, y] (got {value!r})")
+        raise ConfigError(f"{where}: must be a pair of integers [x, y] (got {short_repr(value)})")
     return int(value[0]), int(value[1])
 
 
@@ -49,6 +51,9 @@ def parse_team(data: Any, where: str = "team") -> tuple[tuple[int, int], list[tu
     seekers = data["seekers"]
     if not isinstance(seekers, list) or not seekers:
         raise ConfigError(f"{where}.seekers: must be a non-empty list")
+    if len(seekers) > MAX_SEEKERS:
+        raise ConfigError(f"{where}.seekers: {len(seekers)} seekers; at most {MAX_SEEKERS} "
+                          "(one MAVLink system id each, below the clock's)")
     out = []
     for i, s in enumerate(seekers, 1):
         w = f"{where}.seekers[{i}]"
@@ -81,13 +86,19 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
     """Load and validate a scenario config; ``validate_team=False`` when a --trial team replaces it."""
     from sim_vehicles.mapio import load_map
 
+    from protocol.safeio import InputFileError, read_text_file, safe_load_yaml
+
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        text = read_text_file(path)  # regular files of at most 1 MiB of UTF-8 only
+    except InputFileError as exc:
+        raise ConfigError(f"{path}: config file {'not found' if str(exc) == 'does not exist' else exc}") from None
+    try:
+        data = safe_load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
+        if mark is None and str(exc):
+            raise ConfigError(f"{path}: {exc}") from None
         at = f" at line {mark.line + 1}" if mark else ""
         raise ConfigError(f"{path}: not valid YAML{at}") from None
     if not isinstance(data, dict):
@@ -104,6 +115,9 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
             map_path = (path.parent / data["map"]).resolve()
         grid = load_map(map_path)
         occ = np.asarray(grid.occ)
+        if max(occ.shape) > MAX_MAP_SIDE:
+            raise ConfigError(f"map {map_path} is {occ.shape[1]}x{occ.shape[0]} cells; at most {MAX_MAP_SIDE} "
+                              "cells a side (the dialect's uint16 cell coordinates)")
         if (occ < 0).any():
             n = int((occ < 0).sum())
             raise UserError(f"{map_path}: {n} unknown cells; a world map must be fully known")
@@ -125,11 +139,11 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
         for k in ("max_steps", "trial_min_distance"):
             v = getattr(sim, k)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
-                raise ConfigError(f"sim.{k}: must be a positive integer or null (got {v!r})")
+                raise ConfigError(f"sim.{k}: must be a positive integer or null (got {short_repr(v)})")
         if not isinstance(sim.budget_cells, int) or isinstance(sim.budget_cells, bool) or sim.budget_cells < 0:
-            raise ConfigError(f"sim.budget_cells: must be an integer >= 0 (got {sim.budget_cells!r})")
+            raise ConfigError(f"sim.budget_cells: must be an integer >= 0 (got {short_repr(sim.budget_cells)})")
         if not isinstance(sim.seed, int) or isinstance(sim.seed, bool) or sim.seed < 0:
-            raise ConfigError(f"sim.seed: must be an integer >= 0 (got {sim.seed!r})")
+            raise ConfigError(f"sim.seed: must be an integer >= 0 (got {short_repr(sim.seed)})")
         from protocol.faults import link_plan_from_mapping
 
         links = link_plan_from_mapping(data.get("links"))
