@@ -176,6 +176,37 @@ class BudgetGate(Bus):
                 "per_period": per_period,
             }
 
+    # -- checkpoints -------------------------------------------------------------
+
+    def snapshot(self) -> dict:
+        """The gate's counters as plain data (for a checkpoint): :meth:`restore` puts them back."""
+        with self._lock:
+            return {"refused": self.refused, "wire": dict(self._wire_by_key), "frames": self._frames,
+                    "map_frames": self._map_frames, "cells": self._cells,
+                    "per_period": {p: dict(v) for p, v in self._per_period.items()}}
+
+    def restore(self, snap: dict) -> None:
+        with self._lock:
+            self.refused, self._frames = snap["refused"], snap["frames"]
+            self._map_frames, self._cells = snap["map_frames"], snap["cells"]
+            self._wire_by_key = defaultdict(int, snap["wire"])
+            self._per_period = defaultdict(lambda: defaultdict(int))
+            for p, v in snap["per_period"].items():
+                self._per_period[p].update(v)
+
+    def snapshot_after(self, batches) -> dict:
+        """The :meth:`snapshot` the gate would have once ``batches`` (``[(key, frames)]``) were published.
+
+        Raises :class:`BudgetExceeded` (and publishes nothing) if one would be refused. A
+        supporter checkpoints this *before* sending (write-ahead), so a process killed between
+        sending and its end-of-step checkpoint restarts with those bits already spent: the radio
+        never carries a period's budget twice."""
+        dry = BudgetGate(_Discard(), self.budget_bits, self.b0, self.period_steps, self.header_fn)
+        dry.restore(self.snapshot())
+        for key, frames in batches:
+            dry.publish_many(key, frames)
+        return dry.snapshot()
+
     def subscribe(self, keyexpr: str) -> Subscription:
         return self.bus.subscribe(keyexpr)
 
@@ -184,3 +215,19 @@ class BudgetGate(Bus):
 
     def close(self) -> None:
         self.bus.close()
+
+
+class _Discard(Bus):
+    """A bus that drops every frame (the dry run of :meth:`BudgetGate.snapshot_after`)."""
+
+    def publish(self, key: str, frame: bytes) -> None:
+        pass
+
+    def subscribe(self, keyexpr: str) -> Subscription:  # pragma: no cover - never used
+        raise NotImplementedError
+
+    def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:  # pragma: no cover
+        pass
+
+    def close(self) -> None:
+        pass

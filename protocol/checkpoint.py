@@ -8,8 +8,9 @@ each simulated vehicle after every change of its state (before it answers).
 
 A file is a pickle of ``{"format", "name", "state"}`` written to a temporary
 file in the same directory and renamed over the old one (``os.replace``), so a
-process killed mid-write leaves the previous checkpoint intact. No fsync: a
-checkpoint has to survive the death of its process, not of the machine.
+process killed mid-write leaves the previous checkpoint intact. The file is
+fsynced before the rename and the directory after it, so a checkpoint also
+survives a power loss or kernel crash (the previous one or the new one, whole).
 Pickles are trusted input here — the files are written by the run's own
 processes into its own output directory.
 """
@@ -39,8 +40,25 @@ def save(path: str | os.PathLike, obj: Any) -> int:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
         f.write(data)
+        f.flush()
+        os.fsync(f.fileno())  # the data on disk before the name points at it
     os.replace(tmp, path)
+    fsync_dir(path.parent)  # and the rename itself
     return len(data)
+
+
+def fsync_dir(directory: str | os.PathLike) -> None:
+    """Make a rename in ``directory`` durable (no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def load(path: str | os.PathLike) -> Any | None:

@@ -44,6 +44,7 @@ from protocol.dialect import flysend
 from protocol.messages import MapCells, PathRequest, StepDone, StepTick
 from protocol.signing import SigningConfig, timestamp_from_seconds
 from sim_vehicles.vehicle import VehicleFramer
+from test_codec_fuzz import mutate as codec_mutate  # imported here: importing it mid-draw nests its @given
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("fuzz_decoders", ROOT / "fuzz" / "fuzz_decoders.py")
@@ -127,8 +128,6 @@ def pack(msg, src, key: bytes | None = None, ts_s: float = NOW) -> bytes:
 
 def mutate(draw, frame: bytes) -> bytes:
     """tests/test_codec_fuzz.py's mutations, at least one of them."""
-    from test_codec_fuzz import mutate as codec_mutate
-
     return codec_mutate(draw, frame, at_least=1)
 
 

@@ -378,13 +378,16 @@ def _arm(svc, where: str, step: int) -> None:
         raise ValueError(where)
 
 
-def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int):
+def run_with_a_crash(spec, state_dir: Path, victim: str, where: str, step: int, wire: list | None = None):
+    """``wire``: if given, gets a subscription to every map-cells key (what the radio carried)."""
     from protocol.bus import MemoryBus
     from services.processes.agents import ClockService, SeekerService, SupporterService
     from sim_vehicles.world import World
 
     sc = spec.sc
     bus = MemoryBus()
+    if wire is not None:
+        wire.append(bus.subscribe(f"{keys.run_prefix(spec.run_id)}/seeker/*/cells"))
     world = World(sc.occ, sc.params.phi_obs)
     logged: list[str] = []
     clock = ClockService(spec, bus, None, timeout_s=20, wire_log=False, log=logged.append)
@@ -449,6 +452,34 @@ def test_a_restart_that_loses_nothing_gives_the_uninterrupted_run(maze_ref, tmp_
     res, clock, logged = run_with_a_crash(spec, tmp_path, victim, where, 5)
     _same(ref, res)
     assert clock.restarts == [{"process": victim, "step": 5}], logged
+
+
+def _wire_bits(sub, spec) -> dict[int, int]:
+    """Bits per period of the map-cell frames the radio carried (cells x b0, from their headers)."""
+    from protocol.codec import map_cells_header
+
+    per: dict[int, int] = {}
+    for _key, frame in sub.drain():
+        _seeker, step, _seq, b0, count = map_cells_header(frame)
+        per[step // spec.sc.params.T] = per.get(step // spec.sc.params.T, 0) + count * b0
+    return per
+
+
+def test_a_supporter_killed_between_sending_and_checkpointing_never_spends_a_budget_twice(maze_ref, tmp_path):
+    """Killed right after sending step 5's cells, before its end-of-step checkpoint: the restarted
+    supporter comes back from the write-ahead checkpoint of step 5 and does not send them again, so
+    every period's bits on the wire stay within B and equal the uninterrupted run's."""
+    spec, ref = maze_ref
+    clean: list = []
+    ref2, _clock, _ = run_with_a_crash(spec, tmp_path / "clean", "", "observe", 5, wire=clean)
+    crashed: list = []
+    res, clock, logged = run_with_a_crash(spec, tmp_path / "crash", "supporter", "set_path", 5, wire=crashed)
+    _same(ref, res)
+    assert clock.restarts == [{"process": "supporter", "step": 5}], logged
+    want, got = _wire_bits(clean[0], spec), _wire_bits(crashed[0], spec)
+    assert want[5 // spec.sc.params.T] > 0  # step 5 did send cells
+    assert max(got.values()) <= spec.budget_bits
+    assert got == want
 
 
 @pytest.mark.parametrize("where", ["receive", "after_cells"])

@@ -288,3 +288,25 @@ def test_magic_then_garbage_exits_non_zero(tmp_path, capsys):
     src.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)
     _fails(capsys, ["log", "recover", str(src)], "no readable record")
     assert not (tmp_path / "g.recovered.mcap").exists()
+
+
+# -- finding 8: checkpoints are durable ---------------------------------------------------------
+
+def test_a_checkpoint_is_fsynced_before_and_after_its_rename(tmp_path, monkeypatch):
+    from protocol import checkpoint
+
+    events: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append("fsync-dir" if os.path.isdir(f"/proc/self/fd/{fd}") else "fsync-file")
+        real_fsync(fd)
+
+    def replace(a, b):
+        events.append("rename")
+        real_replace(a, b)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    checkpoint.Checkpoint(tmp_path / "state", "supporter").save({"x": 1})
+    assert events == ["fsync-file", "rename", "fsync-dir"]

@@ -416,6 +416,8 @@ class SupporterService(_Service):
         self._pending: tuple[int, int] | None = None
         self._buffer: list[tuple[str, bytes]] = []
         self._resync = False
+        self._sent_step: int | None = None
+        """Set when restored from the write-ahead checkpoint of a step whose cells were sent."""
         self.want = {keys.cells_key(spec.run_id, sid): 2 for sid in spec.seeker_ids}
         # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
         self.want[self.clock.done_key] = 3 + len(spec.seeker_ids)
@@ -447,9 +449,12 @@ class SupporterService(_Service):
                 self._wait_consumers(self.want)
                 self._resync = False
             if active:
-                msgs, _ = sup.step(k, requests, active)
-                for m in msgs:
-                    self.ep.send_cells(m)
+                if self._sent_step == k:
+                    # Restored from the write-ahead checkpoint of this step: its cells went out
+                    # before the crash and their bits are spent; never send (or count) them twice.
+                    self._sent_step = None
+                else:
+                    self._send_cells(k, sup.step(k, requests, active)[0])
                 nxt = sup.next_cell()
                 path = [nxt] + sup.nav.upcoming(nxt, UAV_LOOKAHEAD - 1)
                 self._vehicle("set_path", self.link.set_path, path)
@@ -458,6 +463,21 @@ class SupporterService(_Service):
         report = self.report()
         self.clock.report(json.dumps(report).encode())
         return report
+
+    def _send_cells(self, k: int, msgs) -> None:
+        """Send step k's map cells, checkpointing first (write-ahead) what the gate will have counted.
+
+        A supporter killed after sending and before its end-of-step checkpoint restarts past
+        ``sup.step(k)`` with these bits spent, and does not send them again (a kill before
+        the sending ends costs those cells' budget without delivering them all: reliable
+        delivery resends what no ack confirms, and the budget holds)."""
+        batches = [(keys.cells_key(self.spec.run_id, m.seeker), self.ep.codec.encode(m)) for m in msgs]
+        if self.checkpoint is not None and batches:
+            state = self._state()
+            state["gate"], state["sent_step"] = self.ep.gate.snapshot_after(batches), k
+            self.checkpoint.save(state)
+        for key, frames in batches:
+            self.ep.gate.publish_many(key, frames)
 
     def _gather(self) -> StepTick:
         """Wait for the next tick; seekers may be faster than it, so keep their frames."""
@@ -512,26 +532,14 @@ class SupporterService(_Service):
                 pending.append((key, frame))
 
     def _state(self) -> dict:
-        g = self.ep.gate
-        with g._lock:
-            gate = {"refused": g.refused, "wire": dict(g._wire_by_key), "frames": g._frames,
-                    "map_frames": g._map_frames, "cells": g._cells,
-                    "per_period": {p: dict(v) for p, v in g._per_period.items()}}
         return {**self._common_state(), "supporter": self.supporter, "pending": self._pending,
-                "buffer": list(self._buffer), "gate": gate}
+                "buffer": list(self._buffer), "gate": self.ep.gate.snapshot(), "sent_step": None}
 
     def _restore(self, st: dict) -> None:
-        from collections import defaultdict
-
         self._restore_common(st)
         self.supporter, self._pending, self._buffer = st["supporter"], st["pending"], list(st["buffer"])
-        g, gs = self.ep.gate, st["gate"]
-        with g._lock:
-            g.refused, g._frames, g._map_frames, g._cells = gs["refused"], gs["frames"], gs["map_frames"], gs["cells"]
-            g._wire_by_key = defaultdict(int, gs["wire"])
-            g._per_period = defaultdict(lambda: defaultdict(int))
-            for p, v in gs["per_period"].items():
-                g._per_period[p].update(v)
+        self.ep.gate.restore(st["gate"])
+        self._sent_step = st.get("sent_step")
 
     def report(self) -> dict:
         sup = self.supporter
