@@ -29,7 +29,7 @@ COMPARED = ("seekers", "total_cost", "cells_sent", "bits_sent", "steps", "all_re
 
 
 @pytest.mark.parametrize("config,framework,trial", CASES)
-def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
+def test_launch_equals_run(tmp_path, capsys, monkeypatch, config, framework, trial):
     argv = ["launch", "--config", config, "--framework", framework, "--budget-cells", "27",
             "--out", str(tmp_path / "launch"), "--watchdog-s", "240"]
     if trial is not None:
@@ -39,11 +39,15 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     out = capsys.readouterr().out
     assert rc == 0, out[-3000:]
     sc, team, budget = resolve_scenario(args)
+    # The launch signed every frame with a fresh key of its own (the default, docs/security.md);
+    # the in-process run signs when given a key: then its wire bytes are the launch's, byte for byte.
+    monkeypatch.setenv("FLYSEND_SIGNING_KEY", "cd" * 32)
     ref = run_one(sc, framework, budget, team, trial, tmp_path / "run")
     got = json.loads((tmp_path / "launch" / "result.json").read_text())
     want = json.loads((tmp_path / "run" / "result.json").read_text())
     for key in COMPARED:
         assert got.get(key) == want.get(key), key
+    assert got["rejections"] == want["rejections"] == {}
     # trajectories too, cell for cell (arrays.npz)
     from services.runtime.results import load_run
 

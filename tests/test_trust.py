@@ -310,3 +310,145 @@ def test_a_checkpoint_is_fsynced_before_and_after_its_rename(tmp_path, monkeypat
     monkeypatch.setattr(os, "replace", replace)
     checkpoint.Checkpoint(tmp_path / "state", "supporter").save({"x": 1})
     assert events == ["fsync-file", "rename", "fsync-dir"]
+
+
+# -- findings 2 and 3: forged frames change nothing, are counted by reason, and blame nobody ----
+
+def _forger(bus, spec, stop):
+    """Joins the bus like any local process: on every tick, for every seeker, map cells marking its
+    goal (and the cells around it) as obstacles, far over the budget, unsigned and with a wrong key."""
+    from protocol import keys
+    from protocol.bus import BusTimeout
+    from protocol.cells import CellCodec
+    from protocol.codec import Codec, Decoder
+    from protocol.ids import COMPANION_COMPID, agent_sysid
+    from protocol.messages import MapCells, RunState, StepTick
+    from protocol.signing import SigningConfig
+
+    cc = spec.cell_codec()
+    plain = Codec(flysend, agent_sysid(0), COMPANION_COMPID, cell_codec=cc)
+    wrong = Codec(flysend, agent_sysid(0), COMPANION_COMPID, cell_codec=cc,
+                  signing=SigningConfig(bytes(32), 0, lambda: 10**9))
+    ticks = bus.subscribe(keys.tick_key(spec.run_id))
+    dec = Decoder(flysend, cell_codec=CellCodec(cc.occ_bits, cc.coord_bits, cc.b0))
+    sent = 0
+    while not stop:
+        try:
+            _key, frame = ticks.get(0.2)
+        except BusTimeout:
+            continue
+        except Exception:  # the bus was closed: the run is over
+            return sent
+        for v in dec.feed(frame):
+            if not isinstance(v, StepTick) or v.state != RunState.RUNNING:
+                continue
+            for sid in spec.seeker_ids:
+                gx, gy = spec.team.seekers[sid - 1][1]
+                cells = tuple((100, min(max(gx + dx, 0), spec.sc.width - 1), min(max(gy + dy, 0), spec.sc.height - 1))
+                              for dx in range(-3, 4) for dy in range(-3, 4))
+                msg = MapCells(sid, v.step, cc.b0, cells, seq=v.step)
+                for codec in (plain, wrong):
+                    for f in codec.encode(msg):
+                        bus.publish(keys.cells_key(spec.run_id, sid), f)
+                        sent += 1
+    return sent
+
+
+def test_forged_cells_change_nothing_are_counted_and_blame_nobody(tmp_path):
+    import itertools
+    import threading
+
+    from protocol.bus import MemoryBus
+    from protocol.logcli import summarize
+    from protocol.signing import SigningConfig
+    from protocol.wirelog_read import read_log
+    from services.core.simulator import run_simulation
+    from services.processes.agents import ClockService, RunSpec, SeekerService, SupporterService
+    from services.runtime.config import load_config
+    from services.runtime.runs import make_transport
+    from sim_vehicles.world import World
+    from test_agents import WorldLink, drive, same
+
+    sc = load_config(ROOT / "configs" / "maze30.yaml")
+    spec = RunSpec(sc, "milp1", 9, sc.team, None, "forged")
+    ref = run_simulation(sc, "milp1", 9, transport=make_transport(sc, "milp1", 9, sc.team))
+    ticks = itertools.count(1)
+    signing = SigningConfig(KEY, 0, lambda: next(ticks))
+    bus = MemoryBus()
+    world = World(sc.occ, sc.params.phi_obs)
+    clock = ClockService(spec, bus, tmp_path, timeout_s=20, signing=signing)
+    services = [SupporterService(spec, bus, WorldLink(world, 0, sc.team.supporter, sc.params.n_h, "uav"),
+                                 timeout_s=20, signing=signing)]
+    services += [SeekerService(spec, sid, bus, WorldLink(world, sid, sc.team.seekers[sid - 1][0], sc.params.n_s, "ugv"),
+                               timeout_s=20, signing=signing) for sid in spec.seeker_ids]
+    stop: list = []
+    forged: list[int] = []
+    forger = threading.Thread(target=lambda: forged.append(_forger(bus, spec, stop)), daemon=True)
+    forger.start()
+    try:
+        res = drive(clock, [s.run for s in services], lambda: None)
+    finally:
+        stop.append(1)
+        forger.join(10)
+        bus.close()
+    same(ref, res)  # the forgery changed nothing
+    assert forged and forged[0] > 0
+    rej = res.extra["rejections"]
+    assert rej.get("unsigned", 0) > 0 and rej.get("bad_signature", 0) > 0, rej
+    assert res.extra["rejections_by_process"]["recorder"]["unsigned"] > 0
+    result = __import__("json").loads((tmp_path / "result.json").read_text())
+    assert result["rejections"] == rej
+    # The wire log: the forger's frames are rejections, not the supporter's over-budget traffic.
+    s = summarize(read_log(tmp_path / "wire.mcap"))
+    assert s["budget_violations"] == 0 and s["max_bits_per_period"] <= spec.budget_bits
+    assert s["total_cells"] == ref.cells_sent
+    assert s["rejections"]["by_reason"]["unsigned"] >= forged[0] // 2
+
+
+def test_launch_gives_its_children_a_fresh_key_by_default_and_only_through_the_environment(capsys):
+    import argparse
+
+    from protocol.signing import ENV_VAR
+    from services.commands.cmd_launch import run_environ
+
+    a = run_environ(argparse.Namespace(), {"PATH": "/bin"})
+    b = run_environ(argparse.Namespace(), {"PATH": "/bin"})
+    assert len(bytes.fromhex(a[ENV_VAR])) == 32 and a[ENV_VAR] != b[ENV_VAR]  # per run, random
+    assert run_environ(argparse.Namespace(), {ENV_VAR: "ab" * 32})[ENV_VAR] == "ab" * 32  # the user's key wins
+    off = run_environ(argparse.Namespace(insecure_no_signing=True), {ENV_VAR: "ab" * 32})
+    assert ENV_VAR not in off and "--insecure-no-signing" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_a_default_launch_signs_every_frame_and_never_shows_its_key(tmp_path, monkeypatch):
+    """No key configured: `flysend launch` makes one; every frame of the run is signed with it; it
+    appears in no command line, no log line and no file of the run."""
+    from protocol.codec import frame_info
+    from protocol.signing import ENV_VAR
+    from protocol.wirelog_read import read_log
+
+    monkeypatch.delenv(ENV_VAR, raising=False)
+    seen: dict = {}
+    import services.processes.supervisor as supervisor
+
+    real = supervisor.Supervisor.__init__
+
+    def spy(self, specs, out_dir, **kw):
+        seen["key"] = kw["environ"][ENV_VAR]
+        seen["argv"] = [" ".join(s.argv) for s in specs]
+        real(self, specs, out_dir, **kw)
+
+    monkeypatch.setattr(supervisor.Supervisor, "__init__", spy)
+    out = tmp_path / "o"
+    assert main(["launch", "--config", str(ROOT / "configs" / "maze30.yaml"), "--framework", "milp1",
+                 "--budget-cells", "9", "--out", str(out), "--watchdog-s", "240"]) == 0
+    key = seen["key"]
+    assert len(key) == 64 and not any(key in a for a in seen["argv"])
+    frames = [r.data for r in read_log(out / "wire.mcap").records if r.encoding == "mavlink2"]
+    assert frames and all(frame_info(f).signed for f in frames)
+    for p in out.rglob("*"):
+        if p.is_file():
+            data = p.read_bytes()
+            assert key.encode() not in data and bytes.fromhex(key) not in data, p
+    result = __import__("json").loads((out / "result.json").read_text())
+    assert result["rejections"] == {} and result["all_reached"]

@@ -32,13 +32,21 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from protocol import checkpoint
 
     out = Path(args.out)
+    from services.commands.cmd_run import check_out
+
+    check_out(out, getattr(args, "force", False))  # never mix two runs in one folder
+    if out.exists() and getattr(args, "force", False):
+        import shutil
+
+        shutil.rmtree(out)
     state = out / "state"
     checkpoint.clear(state)  # a restart must never load another run's state
     # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
     specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
              for s in plan(args, topology="local")]
     with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
-                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"}) as sup:
+                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"},
+                    environ=run_environ(args)) as sup:
         rc = sup.wait()
     result = out / "result.json"
     if rc == 0 and result.exists():
@@ -53,6 +61,30 @@ def cmd_launch(args: argparse.Namespace) -> int:
             print("restarts: " + ", ".join(f"{r['process']} (step {r['step']})" for r in data["restarts"]))
         return 0 if data.get("all_reached", False) else 1
     return rc
+
+
+def run_environ(args: argparse.Namespace, environ=None) -> dict[str, str]:
+    """The launcher's environment for its children: with a signing key, always.
+
+    ``$FLYSEND_SIGNING_KEY`` when set; else a fresh random 32-byte key for this run only
+    (``secrets.token_bytes``), so a run admits only its own processes (docs/security.md). The
+    key travels only in the children's environment: never on a command line, in a log or a
+    file. ``--insecure-no-signing`` removes it (debugging: anyone on the machine can then
+    inject frames into the run)."""
+    import os
+    import secrets
+    import sys
+
+    from protocol.signing import ENV_VAR, KEY_BYTES
+
+    env = dict(os.environ if environ is None else environ)
+    if getattr(args, "insecure_no_signing", False):
+        env.pop(ENV_VAR, None)
+        print("flysend launch: WARNING: --insecure-no-signing: frames are not signed; any process on this "
+              "machine can join the run's bus and inject frames", file=sys.stderr, flush=True)
+    elif ENV_VAR not in env:
+        env[ENV_VAR] = secrets.token_bytes(KEY_BYTES).hex()
+    return env
 
 
 def _non_negative_int(text: str) -> int:
@@ -78,6 +110,10 @@ def register(sub) -> None:
                    help="abort the run after S seconds of wall time (default: no limit)")
     p.add_argument("--grace-s", type=float, default=5.0, metavar="S",
                    help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out (its old contents are removed first)")
+    p.add_argument("--insecure-no-signing", action="store_true",
+                   help="debugging only: do not sign (by default every frame is signed with $FLYSEND_SIGNING_KEY "
+                        "or a fresh per-run key, and frames from outside the run are dropped)")
     p.add_argument("--max-restarts", type=_non_negative_int, default=3, metavar="N",
                    help="restart a service or vehicle that dies up to N times, from its checkpoint "
                         "(default: %(default)s; the clock is never restarted)")

@@ -113,7 +113,9 @@ def _launch(args: argparse.Namespace, framework: str, budget: int, out: Path) ->
 
     sink = io.StringIO()
     print(f"launching {framework}: {len(specs)} processes ...", flush=True)
-    with Supervisor(specs, out, main="clock", stdout=sink, stderr=sink) as sup:
+    from services.commands.cmd_launch import run_environ
+
+    with Supervisor(specs, out, main="clock", stdout=sink, stderr=sink, environ=run_environ(ns)) as sup:
         return sup.wait()
 
 

@@ -41,9 +41,19 @@ def _bus(args: argparse.Namespace):
 
 
 def _signing(args: argparse.Namespace):
-    from services.runtime.runs import signing_config
+    """Bus signing for a service process: timestamps follow its monotonic clock, shifted once to the
+    signing epoch, so a restarted process's frames are newer than its predecessor's (a counter from
+    1 would be refused as replays) and stay within the receivers' 60 s "not from the future" bound."""
+    import os
+    import time
 
-    return signing_config(getattr(args, "signing_key_file", None))
+    from protocol.mavlink_link import clock_signing, signing_offset
+    from protocol.signing import load_signing_key
+
+    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
+    if key is None:
+        return None
+    return clock_signing(key, time.monotonic, signing_offset(time.time(), time.monotonic()))
 
 
 def _vehicle_tap(bus, run: str, agent: int):

@@ -394,6 +394,7 @@ class SeekerService(_Service):
             "belief": _pack(s.belief.astype(np.int16)), "known": _pack(s.known), "sensed": _pack(s.sensed),
             "received": _pack(s.received),
             "radio": self.radio.stats(), "duplicates": s.duplicates, "silent_periods": s.silent_periods,
+            "rejections": _merged(self.ep.decoder.rejections, self.tick_decoder.rejections),
         }
 
 
@@ -549,10 +550,20 @@ class SupporterService(_Service):
             "wire_bytes": sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells")),
             "max_bits_per_period": st["max_bits_per_period"], "budget_refused": st["refused"],
             "radio": self.radio.stats(), "cells_resent": sup.cells_resent,
+            "rejections": _merged(self.ep.decoder.rejections),
         }
 
 
 _STEP_END = (StepStatus.OK, StepStatus.ARRIVED, StepStatus.FAILED)
+
+
+def _merged(*counters) -> dict[str, int]:
+    """Rejected frames per reason over several decoders (result.json ``rejections``)."""
+    out: dict[str, int] = {}
+    for c in counters:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return dict(sorted(out.items()))
 
 
 class ClockService:
@@ -593,6 +604,10 @@ class ClockService:
                                         metadata=run_metadata(spec.sc, spec.framework, spec.budget_cells,
                                                               spec.trial, spec.run_id))
         self.step_wall_s: list[float] = []
+        from collections import Counter
+
+        self.recorder_rejections: Counter[str] = Counter()
+        """Frames the recorder logged as rejections (not signed with the run's key, bad reports)."""
         self._done_frames = 0  # frames taken from the step-report subscription
         self._tap_done = 0  # step-report frames the recorder's tap has delivered
 
@@ -622,14 +637,24 @@ class ClockService:
             self._tap_done += keys.parse_key(key)[0] == "done"
         if self.writer is None:
             return
+        from protocol.signing import verify_frame
+
         for key, frame in frames:
             kind, agent = keys.parse_key(key)
             if kind == "report":
                 report = open_report(frame, self.spec.run_id, agent, self.ep.signing)
                 if report is None:
+                    self.recorder_rejections["bad_report"] += 1
                     self.writer.log_rejection(key, "bad_report", frame, step * STEP_NS, step)
                 else:
                     self.writer.log_report(key, report, step * STEP_NS, step)
+                continue
+            # With a key, a frame not signed with it is not the run's traffic: it is logged as a
+            # rejection, never as a frame (so `log inspect` counts no forger's bits as the supporter's).
+            reason = verify_frame(self.ep.signing.key, frame) if self.ep.signing is not None else None
+            if reason is not None:
+                self.recorder_rejections[reason] += 1
+                self.writer.log_rejection(key, reason, frame, step * STEP_NS, step)
             else:
                 self.writer.log_frame(key, frame, step * STEP_NS, step)
         self.writer.end_step(step)
@@ -770,6 +795,13 @@ class ClockService:
         res.extra["link"] = link
         res.extra["processes"] = True
         res.extra["restarts"] = list(self.restarts)
+        # Frames dropped before anything acted on them, per reason, over every receiver (as the
+        # in-process run's ``rejections``); per process too, with what the recorder refused to log.
+        by_process = {process_name(a): r.get("rejections", {}) for a, r in sorted(reports.items())}
+        by_process["clock"] = _merged(self.ep.decoder.rejections)
+        res.extra["rejections"] = _merged(*by_process.values())
+        by_process["recorder"] = _merged(self.recorder_rejections)
+        res.extra["rejections_by_process"] = by_process
         if self.rate_hz:
             lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]
             res.extra["timing"] = {
