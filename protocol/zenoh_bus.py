@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import heapq
 import itertools
 import threading
 import uuid
@@ -73,6 +74,12 @@ class ZenohBus(Bus):
         self._subs: dict[Subscription, list[tuple[object, object]]] = {}
         self._token_base = uuid.uuid4().hex[:16]
         self._token_seq = itertools.count()
+        # Ids of closed subscriptions, reused (smallest first): Zenoh keeps routing state for every
+        # distinct key expression a session ever declared, in every session of the mesh, so a fresh
+        # token key per subscription grew each process by ~2.8 MB per run of 21 sessions (see
+        # docs/security.md, "Memory over many runs"). Reused ids keep the set of keys bounded.
+        self._free_token_ids: list[int] = []
+        self._token_ids: dict[Subscription, int] = {}
         self._closed = False
         _OPEN.add(self)
 
@@ -141,7 +148,9 @@ class ZenohBus(Bus):
                 raise BusClosed("subscribe on a closed ZenohBus")
             entries = []
             # One id for all expressions of this subscription: it counts once.
-            token_id = f"{self._token_base}-{next(self._token_seq)}"
+            n = heapq.heappop(self._free_token_ids) if self._free_token_ids else next(self._token_seq)
+            self._token_ids[sub] = n
+            token_id = f"{self._token_base}-{n}"
             for i, expr in enumerate(sub.keyexprs):
                 earlier = tuple(e for e in sub.keyexprs[:i] if zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(expr)))
                 cb = on_sample_unless_earlier(earlier) if earlier else on_sample
@@ -167,6 +176,10 @@ class ZenohBus(Bus):
                 zsub.undeclare()
             except zenoh.ZError:
                 pass  # the session is already closed; nothing left to undeclare
+        with self._lock:
+            n = self._token_ids.pop(sub, None)
+            if n is not None:  # free only once undeclared: a live id is never declared twice
+                heapq.heappush(self._free_token_ids, n)
 
     def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:
         """Block until ``count`` subscriptions (in any process, this one included) match ``key``.

@@ -452,3 +452,42 @@ def test_a_default_launch_signs_every_frame_and_never_shows_its_key(tmp_path, mo
             assert key.encode() not in data and bytes.fromhex(key) not in data, p
     result = __import__("json").loads((out / "result.json").read_text())
     assert result["rejections"] == {} and result["all_reached"]
+
+
+# -- finding 8 (memory): a long-lived Zenoh session declares a bounded set of keys ----------------
+
+def test_a_session_serving_run_after_run_declares_a_bounded_set_of_token_keys():
+    """Every subscription announces itself with a liveliness token; with a fresh id each time, every run
+    added new keys that Zenoh keeps state for in every session of the mesh (the RSS growth per run).
+    Closed subscriptions' ids are reused: 50 subscribe/close cycles declare the same key again."""
+    import threading
+
+    import zenoh
+
+    from protocol.keys import TOKEN_PREFIX
+    from protocol.zenoh_bus import ZenohBus
+    from protocol.zenoh_config import ZenohEndpoint, free_tcp_port
+
+    port = free_tcp_port()
+    seen: set[str] = set()
+    lock = threading.Lock()
+    with ZenohBus(ZenohEndpoint.peer_listening(port)) as watcher, \
+            ZenohBus(ZenohEndpoint.peer_connecting(port)) as bus:
+        def on_token(sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                with lock:
+                    seen.add(str(sample.key_expr))
+
+        sub = watcher.session.liveliness().declare_subscriber(f"{TOKEN_PREFIX}/**", on_token)
+        try:
+            keep = bus.subscribe("flysend/soak/clock/tick")  # one that stays open throughout
+            for _ in range(50):
+                s = bus.subscribe(["flysend/soak/seeker/1/cells", "flysend/soak/clock/tick"])
+                bus.wait_for_subscribers("flysend/soak/clock/tick", 2, timeout=10)
+                s.close()
+            keep.close()
+        finally:
+            sub.undeclare()
+    with lock:
+        names = {k.split("/")[2] for k in seen}
+    assert len(names) <= 2, sorted(names)
