@@ -171,8 +171,13 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, np.ndarray | None, int]:
         from PIL import Image, UnidentifiedImageError
     except ImportError:  # pragma: no cover - Pillow ships with matplotlib
         raise _ImageError("only PGM/PPM can be read without Pillow") from None
+    import warnings
+
     try:
-        with Image.open(io.BytesIO(data)) as img:
+        with warnings.catch_warnings():  # our own cap below decides, with a one-line error
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(data))
+        with img:
             if img.width * img.height > MAX_IMAGE_PIXELS:
                 raise _ImageError(f"{img.width}x{img.height} pixels is more than the {MAX_IMAGE_PIXELS} allowed")
             img.load()
