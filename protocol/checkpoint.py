@@ -10,7 +10,9 @@ A file is a pickle of ``{"format", "name", "state"}`` written to a temporary
 file in the same directory and renamed over the old one (``os.replace``), so a
 process killed mid-write leaves the previous checkpoint intact. The file is
 fsynced before the rename and the directory after it, so a checkpoint also
-survives a power loss or kernel crash (the previous one or the new one, whole).
+survives a power loss or kernel crash (the previous one or the new one, whole);
+``FLYSEND_CHECKPOINT_FSYNC=0`` skips both (measured: ~11 ms more per 60 kB save on
+this machine's ext4, no measurable change of a whole `flysend launch`, docs/security.md).
 Pickles are trusted input here — the files are written by the run's own
 processes into its own output directory.
 """
@@ -28,6 +30,9 @@ STATE_DIR_ENV = "FLYSEND_STATE_DIR"
 """Directory of the run's checkpoints (set by ``flysend launch`` for every child)."""
 RESUME_ENV = "FLYSEND_RESUME"
 """Set to 1 in the environment of a restarted process: load the checkpoint first."""
+FSYNC_ENV = "FLYSEND_CHECKPOINT_FSYNC"
+FSYNC = os.environ.get(FSYNC_ENV, "1") != "0"
+"""Checkpoints are fsynced (file, then directory) unless ``$FLYSEND_CHECKPOINT_FSYNC`` is 0."""
 FORMAT = 1
 VEHICLE_RESUMED_TEXT = "flysend: resumed"
 """A restarted vehicle's STATUSTEXT starts with this (its service reports it to the clock)."""
@@ -41,9 +46,11 @@ def save(path: str | os.PathLike, obj: Any) -> int:
     with open(tmp, "wb") as f:
         f.write(data)
         f.flush()
-        os.fsync(f.fileno())  # the data on disk before the name points at it
+        if FSYNC:
+            os.fsync(f.fileno())  # the data on disk before the name points at it
     os.replace(tmp, path)
-    fsync_dir(path.parent)  # and the rename itself
+    if FSYNC:
+        fsync_dir(path.parent)  # and the rename itself
     return len(data)
 
 
