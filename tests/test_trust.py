@@ -491,3 +491,12 @@ def test_a_session_serving_run_after_run_declares_a_bounded_set_of_token_keys():
     with lock:
         names = {k.split("/")[2] for k in seen}
     assert len(names) <= 2, sorted(names)
+
+
+def test_launch_refuses_a_non_empty_out_before_starting_anything(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "result.json").write_text("an earlier run")
+    _fails(capsys, ["launch", "--config", PAPER, "--framework", "ui", "--out", str(out)], "is not empty")
+    assert sorted(p.name for p in out.iterdir()) == ["result.json"]
+    assert (out / "result.json").read_text() == "an earlier run"
