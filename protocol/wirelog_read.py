@@ -168,20 +168,30 @@ def _chunk_records(body: bytes) -> list:
                                uncompressed_size=len(data)))
 
 
+def _whole_metadata(body: bytes) -> bool:
+    """Whether ``body`` is exactly one Metadata record's content (every byte accounted for)."""
+    stream = ReadDataStream(io.BytesIO(body))
+    Metadata.read(stream)
+    return stream.count == len(body)
+
+
 def _resync(data: bytes, start: int) -> int | None:
-    """Offset of the next chunk record at or after ``start`` that reads back whole (CRC and all)."""
-    i = data.find(b"\x06", start)
-    while i >= 0:
-        if i + 9 <= len(data):
-            length = int.from_bytes(data[i + 1:i + 9], "little")
-            if 36 <= length <= len(data) - i - 9:
-                try:
-                    _chunk_records(data[i + 9:i + 9 + length])
-                    return i
-                except Exception:  # not a chunk after all: keep looking
-                    pass
-        i = data.find(b"\x06", i + 1)
-    return None
+    """Offset of the next chunk (CRC and all) or metadata record at or after ``start`` that reads back whole."""
+    best = None
+    for op, check, least in ((0x06, _chunk_records, 36), (0x0C, _whole_metadata, 8)):
+        i = data.find(bytes((op,)), start)
+        while i >= 0 and (best is None or i < best):
+            if i + 9 <= len(data):
+                length = int.from_bytes(data[i + 1:i + 9], "little")
+                if least <= length <= len(data) - i - 9:
+                    try:
+                        if check(data[i + 9:i + 9 + length]) is not False:
+                            best = i
+                            break
+                    except Exception:  # not such a record after all: keep looking
+                        pass
+            i = data.find(bytes((op,)), i + 1)
+    return best
 
 
 def _scan_killed(path: str) -> _Scan:

@@ -191,7 +191,7 @@ def test_bad_teams_maps_and_images_are_refused_before_anything_is_written(tmp_pa
         (tmp_path / name).write_bytes(b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr
                                       + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
                                       + struct.pack(">I", 0) + b"IDAT" + struct.pack(">I", zlib.crc32(b"IDAT")))
-    (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    (tmp_path / "junk.png").write_bytes(b"no image format starts like this")
     cfg = _config_with(tmp_path, **kw)
     err = _fails(capsys, ["run", "--config", str(cfg), "--framework", "ui", "--out", str(tmp_path / "o")], needle)
     assert "BytesIO" not in err
@@ -268,18 +268,26 @@ def test_recover_skips_a_chunk_that_fails_its_crc_and_keeps_the_rest(tmp_path, c
     assert [r for r in records if r.step not in lost] == got
 
 
-def test_a_chunk_claiming_2_to_the_40_bytes_uncompressed_recovers_what_is_there(tmp_path, many_chunks):
-    """The chunk's own uncompressed_size says 2**40: decompressing is capped, the CRC vouches for the data."""
+def test_a_header_claiming_2_to_the_40_bytes_recovers_what_is_there(tmp_path, capsys, many_chunks):
+    """The first record (the MCAP header) says it is 2**40 bytes long: every chunk after it, and the
+    run's metadata record, are still recovered; and a chunk whose own uncompressed_size says 2**40
+    costs nothing (decompression is capped, the CRC vouches for the data)."""
     from protocol.wirelog_read import read_log
 
     blob, records = many_chunks
-    off, _n = next((o, n) for o, op, n in _records(blob) if op == 0x06)
+    recs = _records(blob)
+    assert recs[0][1] == 0x01  # the Header record
     bad = bytearray(blob)
-    bad[off + 9 + 16:off + 9 + 24] = (1 << 40).to_bytes(8, "little")  # uncompressed_size
+    bad[recs[0][0] + 1:recs[0][0] + 9] = (1 << 40).to_bytes(8, "little")
+    off, _n = next((o, n) for o, op, n in recs if op == 0x06)
+    bad[off + 9 + 16:off + 9 + 24] = (1 << 40).to_bytes(8, "little")  # the first chunk's uncompressed_size
     src = tmp_path / "big.mcap"
     src.write_bytes(bytes(bad))
     t0 = time.monotonic()
-    assert read_log(src).records == records
+    assert main(["log", "recover", str(src), "-o", str(tmp_path / "fixed.mcap")]) == 0
+    assert "skipped: record claiming 1099511627776 bytes" in capsys.readouterr().out
+    got = read_log(tmp_path / "fixed.mcap")
+    assert got.records == records and got.metadata["framework"] == "milp1"
     assert time.monotonic() - t0 < 10
 
 
