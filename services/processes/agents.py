@@ -27,7 +27,7 @@ from protocol.dialect import flysend
 from protocol.endpoints import AgentClock, ClockEndpoint, SeekerEndpoint, SupporterEndpoint, open_report
 from protocol.faults import FaultyBus, LinkPlan
 from protocol.ids import SUPPORTER_AGENT
-from protocol.messages import CellsAck, MapCells, PathRequest, RunState, StepDone, StepStatus, StepTick
+from protocol.messages import CellsAck, PathRequest, RunState, StepDone, StepStatus, StepTick
 from protocol.vehicle_link import VehicleLink, VehicleLinkError
 from protocol.checkpoint import VEHICLE_RESUMED_TEXT, Checkpoint
 from services.core.scenario import FRAMEWORKS, Scenario, Team, scenario_b0
@@ -104,22 +104,6 @@ def process_name(agent: int, *, vehicle: bool = False) -> str:
     if agent == SUPPORTER_AGENT:
         return "uav" if vehicle else "supporter"
     return f"ugv{agent}" if vehicle else f"seeker{agent}"
-
-
-_RADIO_COUNTERS = ("frames_sent", "frames_lost", "frames_duplicated", "frames_delayed", "frames_reordered")
-
-
-def _radio_state(radio: FaultyBus) -> dict:
-    with radio._lock:
-        return {"step": radio.step, "rngs": dict(radio._rngs), "held": list(radio._held), "order": radio._order,
-                "counters": {k: getattr(radio, k) for k in _RADIO_COUNTERS}}
-
-
-def _restore_radio(radio: FaultyBus, st: dict) -> None:
-    with radio._lock:
-        radio.step, radio._rngs, radio._held, radio._order = st["step"], dict(st["rngs"]), list(st["held"]), st["order"]
-        for k, v in st["counters"].items():
-            setattr(radio, k, v)
 
 
 
@@ -235,11 +219,11 @@ class _Service:
 
     def _common_state(self) -> dict:
         return {"last_done": self.last_done, "last_status": self.last_status, "observed": self.observed,
-                "radio": _radio_state(self.radio)}
+                "radio": self.radio.state()}
 
     def _restore_common(self, st: dict) -> None:
         self.last_done, self.last_status, self.observed = st["last_done"], st["last_status"], st["observed"]
-        _restore_radio(self.radio, st["radio"])
+        self.radio.restore(st["radio"])
 
     def _state(self) -> dict:
         raise NotImplementedError
@@ -475,7 +459,7 @@ class SupporterService(_Service):
         batches = [(keys.cells_key(self.spec.run_id, m.seeker), self.ep.codec.encode(m)) for m in msgs]
         if self.checkpoint is not None and batches:
             state = self._state()
-            state["gate"], state["sent_step"] = self.ep.gate.snapshot_after(batches), k
+            state["gate"], state["sent_step"] = self.ep.gate.state_after(batches), k
             self.checkpoint.save(state)
         for key, frames in batches:
             self.ep.gate.publish_many(key, frames)
@@ -534,7 +518,7 @@ class SupporterService(_Service):
 
     def _state(self) -> dict:
         return {**self._common_state(), "supporter": self.supporter, "pending": self._pending,
-                "buffer": list(self._buffer), "gate": self.ep.gate.snapshot(), "sent_step": None}
+                "buffer": list(self._buffer), "gate": self.ep.gate.state(), "sent_step": None}
 
     def _restore(self, st: dict) -> None:
         self._restore_common(st)
