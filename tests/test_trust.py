@@ -410,7 +410,10 @@ def test_forged_cells_change_nothing_are_counted_and_blame_nobody(tmp_path):
     s = summarize(read_log(tmp_path / "wire.mcap"))
     assert s["budget_violations"] == 0 and s["max_bits_per_period"] <= spec.budget_bits
     assert s["total_cells"] == ref.cells_sent
-    assert s["rejections"]["by_reason"]["unsigned"] >= forged[0] // 2
+    # every forged frame the recorder saw is in the log as a rejection (the forger may still be
+    # sending after the last step was recorded, so not necessarily all it sent)
+    recorder = res.extra["rejections_by_process"]["recorder"]
+    assert s["rejections"]["by_reason"] == recorder and 0 < recorder["unsigned"] <= forged[0]
 
 
 def test_launch_gives_its_children_a_fresh_key_by_default_and_only_through_the_environment(capsys):
