@@ -35,6 +35,16 @@ def test_launch_equals_run(tmp_path, capsys, monkeypatch, config, framework, tri
     if trial is not None:
         argv += ["--trial", str(trial)]
     args = build_parser().parse_args(argv)
+    monkeypatch.delenv("FLYSEND_SIGNING_KEY", raising=False)
+    import services.processes.supervisor as supervisor
+
+    real, seen = supervisor.Supervisor.__init__, {}
+
+    def spy(self, specs, out_dir, **kw):  # the per-run key the launcher made (docs/security.md)
+        seen["key"] = kw["environ"]["FLYSEND_SIGNING_KEY"]
+        real(self, specs, out_dir, **kw)
+
+    monkeypatch.setattr(supervisor.Supervisor, "__init__", spy)
     rc = cmd_launch(args)
     out = capsys.readouterr().out
     assert rc == 0, out[-3000:]
@@ -57,6 +67,17 @@ def test_launch_equals_run(tmp_path, capsys, monkeypatch, config, framework, tri
     # the wire log holds the vehicle links' traffic too (both directions of every vehicle)
     from protocol.wirelog_read import read_log
 
-    topics = {r.topic for r in read_log(tmp_path / "launch" / "wire.mcap").records}
+    records = read_log(tmp_path / "launch" / "wire.mcap").records
+    topics = {r.topic for r in records}
+    # Every frame of the run, bus and vehicle links, was signed with the launcher's key, which no
+    # file of the run contains.
+    from protocol.codec import frame_info
+
+    assert all(frame_info(r.data).signed for r in records if r.encoding == "mavlink2")
+    key = seen["key"]
+    for p in (tmp_path / "launch").rglob("*"):
+        if p.is_file():
+            data = p.read_bytes()
+            assert key.encode() not in data and bytes.fromhex(key) not in data, p
     n_vehicles = len(team.seekers) + (framework != "ui")
     assert len({t for t in topics if "/vehicle/" in t}) == 2 * n_vehicles

@@ -430,39 +430,36 @@ def test_launch_gives_its_children_a_fresh_key_by_default_and_only_through_the_e
     assert ENV_VAR not in off and "--insecure-no-signing" in capsys.readouterr().err
 
 
-@pytest.mark.timeout(300)
-def test_a_default_launch_signs_every_frame_and_never_shows_its_key(tmp_path, monkeypatch):
-    """No key configured: `flysend launch` makes one; every frame of the run is signed with it; it
-    appears in no command line, no log line and no file of the run."""
-    from protocol.codec import frame_info
+def test_launch_hands_the_key_to_its_supervisor_never_to_a_command_line(tmp_path, monkeypatch):
+    """What `flysend launch` starts: the key in the children's environment, in no argv. (That every
+    frame of a default launch is signed, and that no file of the run holds the key, is checked on
+    every real launch of tests/test_launch_equality.py.)"""
     from protocol.signing import ENV_VAR
-    from protocol.wirelog_read import read_log
+    import services.processes.supervisor as supervisor
 
     monkeypatch.delenv(ENV_VAR, raising=False)
     seen: dict = {}
-    import services.processes.supervisor as supervisor
 
-    real = supervisor.Supervisor.__init__
+    class Fake:
+        def __init__(self, specs, out_dir, **kw):
+            seen["key"], seen["argv"] = kw["environ"][ENV_VAR], [" ".join(s.argv) for s in specs]
+            seen["env"] = [s.env for s in specs]
+            self.restarts = []
 
-    def spy(self, specs, out_dir, **kw):
-        seen["key"] = kw["environ"][ENV_VAR]
-        seen["argv"] = [" ".join(s.argv) for s in specs]
-        real(self, specs, out_dir, **kw)
+        def __enter__(self):
+            return self
 
-    monkeypatch.setattr(supervisor.Supervisor, "__init__", spy)
-    out = tmp_path / "o"
-    assert main(["launch", "--config", str(ROOT / "configs" / "maze30.yaml"), "--framework", "milp1",
-                 "--budget-cells", "9", "--out", str(out), "--watchdog-s", "240"]) == 0
+        def __exit__(self, *a):
+            return False
+
+        def wait(self):
+            return 3
+
+    monkeypatch.setattr(supervisor, "Supervisor", Fake)
+    assert main(["launch", "--config", PAPER, "--framework", "milp1", "--out", str(tmp_path / "o")]) == 3
     key = seen["key"]
-    assert len(key) == 64 and not any(key in a for a in seen["argv"])
-    frames = [r.data for r in read_log(out / "wire.mcap").records if r.encoding == "mavlink2"]
-    assert frames and all(frame_info(f).signed for f in frames)
-    for p in out.rglob("*"):
-        if p.is_file():
-            data = p.read_bytes()
-            assert key.encode() not in data and bytes.fromhex(key) not in data, p
-    result = __import__("json").loads((out / "result.json").read_text())
-    assert result["rejections"] == {} and result["all_reached"]
+    assert len(bytes.fromhex(key)) == 32
+    assert not any(key in a for a in seen["argv"]) and not any(key in str(e) for e in seen["env"])
 
 
 # -- finding 8 (memory): a long-lived Zenoh session declares a bounded set of keys ----------------
