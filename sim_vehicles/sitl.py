@@ -120,7 +120,10 @@ def serve(vehicle, framers, endpoints: list[UdpEndpoint], kind: str, persist: _P
                 e, fr = socks[fd]
                 while (got := e.recv()) is not None:
                     data, addr = got
+                    accepted = fr.decoder.accepted
                     replies = fr.handle(data, time.monotonic())
+                    if fr.decoder.accepted > accepted:  # a peer only once a frame passed every check
+                        e.add_peer(addr)
                     # Saved before answering: what a companion has seen is in the checkpoint.
                     if persist is not None:
                         send_all(persist.after_input(bool(endpoints[0].peers)))
