@@ -414,3 +414,69 @@ def save_map(
     )
     yaml_path.write_text(text, encoding="utf-8")
     return image_path
+
+
+# --- unknown cells ----------------------------------------------------------
+# A world map must say, for every cell, what is there; a SLAM map (map_saver's grey 205)
+# leaves everything the robot never saw unknown. These two steps, applied after load_map,
+# turn such a map into a world (docs/decisions.md, "Unknown cells of a world map").
+
+UNKNOWN_POLICIES = ("occupied", "free", "error")
+DEFAULT_UNKNOWN_POLICY = "occupied"
+"""What a SLAM user expects: space the robot never saw is not space it may drive through."""
+
+UNKNOWN_FIX = ("choose what they are with --unknown occupied|free (config key 'unknown:'), "
+               "or cut the map to its known area with --crop-known (config key 'crop_known: true')")
+
+
+def check_unknown_policy(policy: object, where: str = "--unknown") -> str:
+    """``policy`` if it is one of :data:`UNKNOWN_POLICIES`, else a MapFileError naming the choices."""
+    if policy not in UNKNOWN_POLICIES:
+        raise MapFileError(f"{where}: must be one of {', '.join(UNKNOWN_POLICIES)}, got {policy!r}")
+    return str(policy)
+
+
+def known_bounds(grid: GridMap) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``, the smallest box (half-open, cells) holding every known cell."""
+    ys, xs = np.nonzero(np.asarray(grid.occ) >= 0)
+    if xs.size == 0:
+        raise MapFileError(f"map {grid.name}: every cell is unknown; there is no known area to use")
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def crop_known(grid: GridMap) -> tuple[GridMap, tuple[int, int]]:
+    """The grid cut to :func:`known_bounds`, and the ``(x, y)`` offset of its cell (0, 0) in ``grid``.
+
+    The origin moves to the new lower-left cell (rotated by the map's yaw, as map_server's
+    origin is the lower-left pixel's pose), so every kept cell stays where it was in the world.
+    """
+    x0, y0, x1, y1 = known_bounds(grid)
+    ox, oy, yaw = grid.origin
+    dx, dy = x0 * grid.resolution, y0 * grid.resolution
+    origin = (ox + dx * math.cos(yaw) - dy * math.sin(yaw), oy + dx * math.sin(yaw) + dy * math.cos(yaw), yaw)
+    occ = np.ascontiguousarray(np.asarray(grid.occ)[y0:y1, x0:x1])
+    return GridMap(occ=occ, resolution=grid.resolution, origin=origin, name=grid.name), (x0, y0)
+
+
+def fill_unknown(grid: GridMap, policy: str = DEFAULT_UNKNOWN_POLICY, *, source: object = None,
+                 cropped: bool = False) -> GridMap:
+    """The grid with every unknown cell (-1) made ``occupied`` (100) or ``free`` (0).
+
+    ``error`` refuses a map with unknown cells, with a message that names the fix;
+    ``source`` (the map file) names the map in it; ``cropped``: the grid is already cut to its known area.
+    """
+    check_unknown_policy(policy)
+    occ = np.asarray(grid.occ)
+    unknown = occ < 0
+    n = int(unknown.sum())
+    if n == 0:
+        return grid
+    if policy == "error":
+        if cropped:
+            raise MapFileError(f"{source or grid.name}: {n} unknown cells inside the known area's bounding box "
+                               "(--unknown error, --crop-known); choose what they are with --unknown occupied|free "
+                               "(config key 'unknown:')")
+        raise MapFileError(f"{source or grid.name}: {n} unknown cells (--unknown error); {UNKNOWN_FIX}")
+    out = occ.copy()
+    out[unknown] = OCCUPIED if policy == "occupied" else FREE
+    return GridMap(occ=out, resolution=grid.resolution, origin=grid.origin, name=grid.name)

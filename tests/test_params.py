@@ -210,8 +210,9 @@ def test_map_errors_are_user_errors_naming_the_file(tmp_path):
     occ = np.zeros((6, 6), dtype=np.int16)
     occ[0, 1] = -1
     write_map(tmp_path, occ, "u.yaml")
-    with pytest.raises(UserError, match="u.yaml.*unknown"):
-        load_config(write_config(tmp_path, base_config("u.yaml")))
+    with pytest.raises(UserError, match="u.yaml.*unknown"):  # an unknown cell with --unknown error
+        load_config(write_config(tmp_path, base_config("u.yaml")), unknown="error")
+    assert load_config(write_config(tmp_path, base_config("u.yaml"))).occ[0, 1] == 100  # the default: occupied
 
 
 def test_map_override(tmp_path):

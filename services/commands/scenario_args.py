@@ -6,6 +6,7 @@ import argparse
 from services.commands.argtypes import nonneg_int, probability
 from services.core.scenario import FRAMEWORKS, Scenario
 from services.runtime.config import load_config, trial_team
+from sim_vehicles.mapio import UNKNOWN_POLICIES
 from services.core.scenario import scenario_b0
 
 DEFAULT_CONFIG = "configs/terrain32.yaml"
@@ -48,6 +49,12 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
     p.add_argument("--trial", type=nonneg_int, help="the K-th seeded random team instead of the config's team")
     p.add_argument("--seed", type=nonneg_int, help="base seed of the random teams (default: the config's)")
     p.add_argument("--map", help="a ROS map_server YAML to use instead of the config's map")
+    p.add_argument("--unknown", choices=UNKNOWN_POLICIES, default=None,
+                   help="the map's unknown cells (map_saver's grey 205) are occupied, free, or an error "
+                        "(default: the config's unknown:, else occupied)")
+    p.add_argument("--crop-known", action="store_true", default=None,
+                   help="cut the map to the smallest box holding its known cells (default: the config's "
+                        "crop_known:, else no); the config's team cells stay the map file's cells")
     f = p.add_argument_group("faulty links", "seeded radio faults on every link (default: the config's links:, "
                              "else perfect links as the paper assumes)")
     f.add_argument("--link-loss", type=probability, metavar="P", help="probability a frame is lost")
@@ -60,7 +67,8 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
 
 def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     """(scenario, team, budget_cells) from the shared arguments."""
-    sc = load_config(args.config, args.map, validate_team=args.trial is None)
+    sc = load_config(args.config, args.map, validate_team=args.trial is None,
+                     unknown=getattr(args, "unknown", None), crop_known=getattr(args, "crop_known", None))
     b0 = scenario_b0(sc)
     if args.budget_bits is not None:
         budget = args.budget_bits // b0

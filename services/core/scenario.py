@@ -54,6 +54,12 @@ class Scenario:
     raw: dict[str, Any] = field(default_factory=dict)
     links: Any = None
     """protocol.faults.LinkPlan: the radio's faults (none by default: the paper's perfect links)."""
+    map_offset: tuple[int, int] = (0, 0)
+    """The map file's cell of cell (0, 0) (not (0, 0) when the map was cropped to its known area)."""
+    map_resolution: float = 1.0
+    """Metres per cell (the map file's ``resolution``)."""
+    map_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """World pose ``(x, y, yaw)`` of cell (0, 0)'s lower-left corner (map_server's ``origin``, moved by a crop)."""
 
     @property
     def width(self) -> int:

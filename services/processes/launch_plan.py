@@ -175,12 +175,14 @@ def scenario_argv(args: argparse.Namespace, *, framework: bool = True) -> list[s
     if framework:
         out += ["--framework", args.framework]
     for flag, attr in (("--budget-cells", "budget_cells"), ("--budget-bits", "budget_bits"),
-                       ("--trial", "trial"), ("--seed", "seed"), ("--map", "map"),
+                       ("--trial", "trial"), ("--seed", "seed"), ("--map", "map"), ("--unknown", "unknown"),
                        ("--link-loss", "link_loss"), ("--link-delay", "link_delay"), ("--link-dup", "link_dup"),
                        ("--link-reorder", "link_reorder"), ("--link-seed", "link_seed")):
         value = getattr(args, attr, None)
         if value is not None:
             out += [flag, str(value)]
+    if getattr(args, "crop_known", None):
+        out.append("--crop-known")
     for window in getattr(args, "outage", None) or ():
         out += ["--outage", str(window)]
     return out
@@ -190,7 +192,9 @@ def count_seekers(args: argparse.Namespace) -> int:
     """r, the team size of the scenario (a --trial team has as many seekers as the config's)."""
     from services.runtime.config import load_config
 
-    return len(load_config(args.config, getattr(args, "map", None)).team.seekers)
+    return len(load_config(args.config, getattr(args, "map", None), validate_team=getattr(args, "trial", None) is None,
+                           unknown=getattr(args, "unknown", None),
+                           crop_known=getattr(args, "crop_known", None)).team.seekers)
 
 
 def _build(args: argparse.Namespace, n_seekers: int, ep: Endpoints) -> list[ProcessSpec]:

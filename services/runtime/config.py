@@ -3,6 +3,8 @@
 Layout (every key validated; unknown keys are errors)::
 
     map: maps/terrain32.yaml      # ROS map_server YAML, relative to this file
+    unknown: occupied             # the map's unknown cells: occupied (default), free or error
+    crop_known: false             # true: cut the map to the smallest box holding its known cells
     params: {...}                 # services.core.params.Params; defaults = the paper's box
     team:                         # the paper's 1-indexed (x, y) cells
       supporter: [8, 8]
@@ -26,7 +28,7 @@ from protocol.errors import ConfigError, UserError
 from services.core.params import Params
 from services.core.scenario import Scenario, SimSettings, Team
 
-TOP_KEYS = {"map", "params", "team", "sim", "name", "links"}
+TOP_KEYS = {"map", "unknown", "crop_known", "params", "team", "sim", "name", "links"}
 SIM_KEYS = {"max_steps", "budget_cells", "trial_min_distance", "seed"}
 
 def _cell(value: Any, where: str) -> tuple[int, int]:
@@ -77,9 +79,46 @@ def check_team(team: Team, occ: np.ndarray, phi_obs: int) -> None:
                                   f"(occupancy {o} > phi_obs {phi_obs})")
 
 
-def load_config(path: str | Path, map_override: str | Path | None = None, *, validate_team: bool = True) -> Scenario:
-    """Load and validate a scenario config; ``validate_team=False`` when a --trial team replaces it."""
-    from sim_vehicles.mapio import load_map
+def world_map(map_path: Path, unknown: str, crop: bool):
+    """The map file as a world: cut to its known area when ``crop``, then unknown cells per ``unknown``.
+
+    Returns ``(grid, offset)``, ``offset`` the map-file cell of the world's cell (0, 0).
+    """
+    from sim_vehicles.mapio import crop_known, fill_unknown, load_map
+
+    grid = load_map(map_path)
+    offset = (0, 0)
+    if crop:
+        grid, offset = crop_known(grid)
+    return fill_unknown(grid, unknown, source=map_path, cropped=crop), offset
+
+
+def _unknown_choice(data: dict, unknown: str | None, crop_known: bool | None) -> tuple[str, bool]:
+    from sim_vehicles.mapio import DEFAULT_UNKNOWN_POLICY, check_unknown_policy
+
+    if unknown is None:
+        unknown = data.get("unknown", DEFAULT_UNKNOWN_POLICY)
+        try:
+            check_unknown_policy(unknown, "unknown")
+        except UserError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        check_unknown_policy(unknown, "--unknown")
+    if crop_known is None:
+        crop_known = data.get("crop_known", False)
+        if not isinstance(crop_known, bool):
+            raise ConfigError(f"crop_known: must be true or false (got {crop_known!r})")
+    return unknown, bool(crop_known)
+
+
+def load_config(path: str | Path, map_override: str | Path | None = None, *, validate_team: bool = True,
+                unknown: str | None = None, crop_known: bool | None = None) -> Scenario:
+    """Load and validate a scenario config; ``validate_team=False`` when a --trial team replaces it.
+
+    ``unknown`` / ``crop_known`` (the command line's ``--unknown`` / ``--crop-known``) override
+    the config's ``unknown:`` / ``crop_known:``. The team's cells are the map file's cells; with
+    ``crop_known`` they move with the crop (and must lie in the known area).
+    """
 
     path = Path(path)
     if not path.is_file():
@@ -92,9 +131,9 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
         raise ConfigError(f"{path}: not valid YAML{at}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: must be a YAML mapping")
-    unknown = sorted(set(data) - TOP_KEYS)
-    if unknown:
-        raise ConfigError(f"{path}: unknown key {unknown[0]!r} (known: {', '.join(sorted(TOP_KEYS))})")
+    extra_keys = sorted(set(data) - TOP_KEYS)
+    if extra_keys:
+        raise ConfigError(f"{path}: unknown key {extra_keys[0]!r} (known: {', '.join(sorted(TOP_KEYS))})")
     try:
         if map_override is not None:
             map_path = Path(map_override)
@@ -102,11 +141,9 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
             if "map" not in data or not isinstance(data["map"], str):
                 raise ConfigError("map: must name a map_server YAML file")
             map_path = (path.parent / data["map"]).resolve()
-        grid = load_map(map_path)
+        policy, crop = _unknown_choice(data, unknown, crop_known)
+        grid, offset = world_map(map_path, policy, crop)
         occ = np.asarray(grid.occ)
-        if (occ < 0).any():
-            n = int((occ < 0).sum())
-            raise UserError(f"{map_path}: {n} unknown cells; a world map must be fully known")
         params = Params.from_mapping(data.get("params"))
         if occ.max() > params.phi_max:
             raise ConfigError(f"params.phi_max: map {map_path} has occupancy {int(occ.max())} > phi_max {params.phi_max}")
@@ -136,13 +173,29 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
         if "team" not in data:
             raise ConfigError("team: missing (supporter and seekers, 1-indexed)")
         sup, seekers = parse_team(data["team"])
-        team = Team((sup[0] - 1, sup[1] - 1), [((s[0] - 1, s[1] - 1), (g[0] - 1, g[1] - 1)) for s, g in seekers])
+        ox, oy = offset
+        if validate_team and crop:
+            _check_in_crop(sup, seekers, offset, occ.shape)
+        team = Team((sup[0] - 1 - ox, sup[1] - 1 - oy),
+                    [((s[0] - 1 - ox, s[1] - 1 - oy), (g[0] - 1 - ox, g[1] - 1 - oy)) for s, g in seekers])
         if validate_team:
             check_team(team, occ, params.phi_obs)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     name = data.get("name") or path.stem
-    return Scenario(str(name), map_path, occ.astype(np.int16), params, team, sim, path, data, links)
+    return Scenario(str(name), map_path, occ.astype(np.int16), params, team, sim, path, data, links,
+                    map_offset=offset, map_resolution=grid.resolution, map_origin=grid.origin)
+
+
+def _check_in_crop(sup, seekers, offset: tuple[int, int], shape: tuple[int, int]) -> None:
+    """Every 1-indexed map-file cell of the team inside the box crop_known kept."""
+    (ox, oy), (h, w) = offset, shape
+    cells = [("supporter", sup)] + [(f"seeker {i} {what}", c) for i, (s, g) in enumerate(seekers, 1)
+                                    for what, c in (("start", s), ("goal", g))]
+    for what, (x, y) in cells:
+        if not (ox < x <= ox + w and oy < y <= oy + h):
+            raise ConfigError(f"team: {what} ({x}, {y}) is outside the known area that crop_known keeps "
+                              f"(cells {ox + 1}..{ox + w} x {oy + 1}..{oy + h} of the map file)")
 
 
 def trial_team(sc: Scenario, trial: int, seed: int | None = None) -> Team:
