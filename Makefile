@@ -11,8 +11,9 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): $(BIN)/python pyproject.toml
+$(STAMP): $(BIN)/python pyproject.toml tests/foxglove_reader/package-lock.json
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	npm ci --prefix tests/foxglove_reader --no-audit --no-fund --silent
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -4,9 +4,10 @@ Pure functions returning plain dicts ready for ``json.dumps``; the wire log
 (``protocol.wirelog``) writes them on JSON channels whose ``jsonschema`` schema
 carries the well-known name, which is how Foxglove recognises them.
 
-The JSON schemas below describe the subset of the Foxglove schemas these
-builders produce (field names, types and the ``contentEncoding: base64`` of
-byte fields, which Foxglove needs to decode ``Grid.data``).
+The schemas are Foxglove's official JSON schemas, embedded unchanged
+(``protocol/foxglove_schemas/``, from the npm package ``@foxglove/schemas``), and
+every builder emits every field they require (empty arrays for the primitive
+kinds an entity does not use).
 
 Geometry: a grid cell ``(x, y)`` (0-indexed, ``(0, 0)`` the lower-left cell)
 covers ``[ox + x*res, ox + (x+1)*res) x [oy + y*res, oy + (y+1)*res)`` in the
@@ -20,7 +21,9 @@ so a single colour-mapped field shows free, occupied and unknown.
 from __future__ import annotations
 
 import base64
+import json
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -40,94 +43,21 @@ RGBA = tuple[float, float, float, float]
 
 
 # --------------------------------------------------------------------------- schemas
-def _obj(**props: dict) -> dict:
-    return {"type": "object", "properties": props}
+_SCHEMA_DIR = Path(__file__).with_name("foxglove_schemas")
 
 
-_NUM = {"type": "number"}
-_INT = {"type": "integer", "minimum": 0}
-_TIME = {
-    "type": "object",
-    "title": "time",
-    "properties": {"sec": _INT, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
-}
-_DURATION = {
-    "type": "object",
-    "title": "duration",
-    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
-}
-_VEC3 = {"title": "foxglove.Vector3", **_obj(x=_NUM, y=_NUM, z=_NUM)}
-_VEC2 = {"title": "foxglove.Vector2", **_obj(x=_NUM, y=_NUM)}
-_QUAT = {"title": "foxglove.Quaternion", **_obj(x=_NUM, y=_NUM, z=_NUM, w=_NUM)}
-_POSE = {"title": "foxglove.Pose", **_obj(position=_VEC3, orientation=_QUAT)}
-_COLOR = {"title": "foxglove.Color", **_obj(r=_NUM, g=_NUM, b=_NUM, a=_NUM)}
-_POINT3 = {"title": "foxglove.Point3", **_obj(x=_NUM, y=_NUM, z=_NUM)}
-_SHAPE = {"title": "", **_obj(pose=_POSE, size=_VEC3, color=_COLOR)}
+def official_schema_bytes(name: str) -> bytes:
+    """The official Foxglove JSON schema ``name`` (e.g. ``foxglove.Grid``), byte for byte as published.
 
-GRID_SCHEMA: dict = {
-    "title": GRID_SCHEMA_NAME,
-    "description": "A 2D grid of data",
-    **_obj(
-        timestamp=_TIME,
-        frame_id={"type": "string"},
-        pose=_POSE,
-        column_count=_INT,
-        cell_size=_VEC2,
-        row_stride=_INT,
-        cell_stride=_INT,
-        fields={
-            "type": "array",
-            "items": {
-                "title": "foxglove.PackedElementField",
-                **_obj(name={"type": "string"}, offset=_INT, type={"type": "integer"}),
-            },
-        },
-        data={"type": "string", "contentEncoding": "base64"},
-    ),
-}
+    Copied unchanged from the npm package ``@foxglove/schemas`` (see foxglove_schemas/README.md).
+    """
+    return (_SCHEMA_DIR / f"{name}.json").read_bytes()
 
-SCENE_UPDATE_SCHEMA: dict = {
-    "title": SCENE_UPDATE_SCHEMA_NAME,
-    "description": "An update to the entities displayed in a 3D scene",
-    **_obj(
-        deletions={
-            "type": "array",
-            "items": {
-                "title": "foxglove.SceneEntityDeletion",
-                **_obj(timestamp=_TIME, type={"type": "integer"}, id={"type": "string"}),
-            },
-        },
-        entities={
-            "type": "array",
-            "items": {
-                "title": "foxglove.SceneEntity",
-                **_obj(
-                    timestamp=_TIME,
-                    frame_id={"type": "string"},
-                    id={"type": "string"},
-                    lifetime=_DURATION,
-                    frame_locked={"type": "boolean"},
-                    cubes={"type": "array", "items": {**_SHAPE, "title": "foxglove.CubePrimitive"}},
-                    spheres={"type": "array", "items": {**_SHAPE, "title": "foxglove.SpherePrimitive"}},
-                    lines={
-                        "type": "array",
-                        "items": {
-                            "title": "foxglove.LinePrimitive",
-                            **_obj(
-                                type={"type": "integer"},
-                                pose=_POSE,
-                                thickness=_NUM,
-                                scale_invariant={"type": "boolean"},
-                                points={"type": "array", "items": _POINT3},
-                                color=_COLOR,
-                            ),
-                        },
-                    },
-                ),
-            },
-        },
-    ),
-}
+
+GRID_SCHEMA_BYTES = official_schema_bytes(GRID_SCHEMA_NAME)
+SCENE_UPDATE_SCHEMA_BYTES = official_schema_bytes(SCENE_UPDATE_SCHEMA_NAME)
+GRID_SCHEMA: dict = json.loads(GRID_SCHEMA_BYTES)
+SCENE_UPDATE_SCHEMA: dict = json.loads(SCENE_UPDATE_SCHEMA_BYTES)
 
 
 # --------------------------------------------------------------------------- builders
@@ -256,19 +186,28 @@ def path_entity(
             "scale_invariant": False,
             "points": points,
             "color": _color(color),
+            "colors": [],   # empty: every point has ``color``
+            "indices": [],  # empty: the points in order
         }
     ]
     return entity
 
 
+PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+"""Every primitive array of a ``foxglove.SceneEntity`` (all required, empty when unused)."""
+
+
 def _entity(entity_id: str, timestamp_ns: int, frame_id: str) -> dict:
-    return {
+    entity = {
         "timestamp": timestamp(timestamp_ns),
         "frame_id": frame_id,
         "id": str(entity_id),
         "lifetime": {"sec": 0, "nsec": 0},
         "frame_locked": False,
+        "metadata": [],
     }
+    entity.update({kind: [] for kind in PRIMITIVES})
+    return entity
 
 
 def scene_update(entities: Sequence[dict], *, deletions: Sequence[dict] = ()) -> dict:

@@ -10,6 +10,10 @@ File layout (read back by :mod:`protocol.wirelog_read`, opened as-is in Foxglove
 * One channel per bus key expression / link name, registered the first time
   it is used, with message encoding ``mavlink2`` and no schema (schema id 0);
   each message's data is one raw frame, byte for byte.
+* Beside it, every frame that decodes (the flysend dialect with common.xml) also
+  as JSON on ``<key>/<MESSAGE_NAME>``, schema ``mavlink.<MESSAGE_NAME>`` generated
+  from the dialect XML (:mod:`protocol.mavlink_json`), same log time and step, so
+  Foxglove's panels show the fields.
 * JSON channels with Foxglove well-known schemas (``foxglove.Grid`` for agent
   maps, ``foxglove.SceneUpdate`` for positions and paths, see
   :mod:`protocol.foxglove`) and ``flysend/rejections`` (schema
@@ -92,7 +96,13 @@ class WireLogWriter:
         *,
         metadata: Mapping[str, str | int | float | None],
         chunk_size: int = 1024 * 1024,
+        decode_mavlink: bool = True,
+        live=None,
     ) -> None:
+        """``decode_mavlink``: also log each frame decoded as JSON (see the module docstring).
+        ``live``: an optional sink that gets every channel and message as they are written
+        (``channel(cid, topic, encoding, schema_name, schema_bytes)`` and
+        ``message(cid, log_time_ns, data)``; e.g. a Foxglove WebSocket server)."""
         missing = [k for k in REQUIRED_METADATA if k not in metadata]
         if missing:
             raise ValueError(f"wire log metadata is missing {', '.join(missing)}")
@@ -110,15 +120,23 @@ class WireLogWriter:
         self._schemas: dict[str, int] = {}
         self._closed = False
         self.messages = 0
+        self._schema_data: dict[int, tuple[str, bytes]] = {}
+        self.live = live
+        self._decoder = None
+        if decode_mavlink:
+            from protocol.mavlink_json import FrameDecoder
+
+            self._decoder = FrameDecoder()
 
     # ------------------------------------------------------------- channels
-    def _schema_id(self, name: str, schema: dict) -> int:
+    def _schema_id(self, name: str, schema: dict | bytes) -> int:
+        """The id of schema ``name``; ``schema`` a dict, or bytes embedded as they are (official schemas)."""
         sid = self._schemas.get(name)
         if sid is None:
-            sid = self._writer.register_schema(
-                name=name, encoding=JSONSCHEMA_ENCODING, data=json.dumps(schema).encode()
-            )
+            data = schema if isinstance(schema, bytes) else json.dumps(schema).encode()
+            sid = self._writer.register_schema(name=name, encoding=JSONSCHEMA_ENCODING, data=data)
             self._schemas[name] = sid
+            self._schema_data[sid] = (name, data)
         return sid
 
     def _channel(self, topic: str, encoding: str, schema_id: int = 0) -> int:
@@ -128,6 +146,9 @@ class WireLogWriter:
                 raise ValueError(f"wire log topic {topic!r} is already used with another encoding")
             cid = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=schema_id)
             self._channels[(topic, encoding)] = cid
+            if self.live is not None:
+                name, data = self._schema_data.get(schema_id, ("", b""))
+                self.live.channel(cid, topic, encoding, name, data)
         return cid
 
     def _add(self, cid: int, log_time_ns: int, step: int, data: bytes) -> None:
@@ -142,15 +163,25 @@ class WireLogWriter:
             publish_time=int(log_time_ns), sequence=int(step),
         )
         self.messages += 1
+        if self.live is not None:
+            self.live.message(cid, int(log_time_ns), data)
 
-    def _add_json(self, topic: str, schema_name: str, schema: dict, obj: dict, log_time_ns: int, step: int) -> None:
+    def _add_json(self, topic: str, schema_name: str, schema: dict | bytes, obj: dict, log_time_ns: int, step: int) -> None:
         cid = self._channel(topic, JSON_ENCODING, self._schema_id(schema_name, schema))
         self._add(cid, log_time_ns, step, json.dumps(obj, separators=(",", ":")).encode())
 
     # ------------------------------------------------------------- logging
     def log_frame(self, key: str, frame: bytes, log_time_ns: int, step: int) -> None:
-        """Log one raw MAVLink 2 frame seen on bus key / link ``key``."""
-        self._add(self._channel(key, MAVLINK2_ENCODING), log_time_ns, step, bytes(frame))
+        """Log one raw MAVLink 2 frame seen on bus key / link ``key`` (and, when it decodes, its JSON)."""
+        frame = bytes(frame)
+        self._add(self._channel(key, MAVLINK2_ENCODING), log_time_ns, step, frame)
+        if self._decoder is not None:
+            decoded = self._decoder.decode(frame)
+            if decoded is not None:
+                from protocol.mavlink_json import message_schema, schema_name
+
+                name, msgid, obj = decoded
+                self._add_json(f"{key}/{name}", schema_name(name), message_schema(msgid), obj, log_time_ns, step)
 
     def log_report(self, key: str, report: dict, log_time_ns: int, step: int) -> None:
         """Log an agent's final report (validated JSON) on its report key."""
@@ -175,7 +206,7 @@ class WireLogWriter:
     ) -> None:
         """Log an agent's ``[y, x]`` occupancy map as a ``foxglove.Grid`` (unknown = 255)."""
         msg = foxglove.grid(occupancy, timestamp_ns=log_time_ns, resolution=resolution, origin=origin, frame_id=frame_id)
-        self._add_json(topic, foxglove.GRID_SCHEMA_NAME, foxglove.GRID_SCHEMA, msg, log_time_ns, step)
+        self._add_json(topic, foxglove.GRID_SCHEMA_NAME, foxglove.GRID_SCHEMA_BYTES, msg, log_time_ns, step)
 
     def log_scene(
         self,
@@ -203,7 +234,8 @@ class WireLogWriter:
 
     def log_scene_update(self, topic: str, update: dict, *, log_time_ns: int, step: int) -> None:
         """Log a ready-made ``foxglove.SceneUpdate`` dict (built with :mod:`protocol.foxglove`)."""
-        self._add_json(topic, foxglove.SCENE_UPDATE_SCHEMA_NAME, foxglove.SCENE_UPDATE_SCHEMA, update, log_time_ns, step)
+        self._add_json(topic, foxglove.SCENE_UPDATE_SCHEMA_NAME, foxglove.SCENE_UPDATE_SCHEMA_BYTES, update,
+                       log_time_ns, step)
 
     def end_step(self, step: int) -> None:
         """Step ``step`` is over: close the open chunk and flush it to the file."""

@@ -268,7 +268,11 @@ def test_recover_refuses_to_overwrite_its_input(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- foxglove channels
 def _conforms(obj, schema, where="$") -> None:
-    """A small JSON-schema check (type, properties, items, minimum/maximum)."""
+    """The official schema validates ``obj`` (jsonschema), and ``obj`` has no field the schema lacks."""
+    if where == "$":
+        import jsonschema
+
+        jsonschema.validate(obj, schema)
     t = schema.get("type")
     if t == "object":
         assert isinstance(obj, dict), where
@@ -326,7 +330,7 @@ def test_scene_hand_checked() -> None:
     )
     _conforms(s, foxglove.SCENE_UPDATE_SCHEMA)
     pos, path = s["entities"]
-    assert pos["id"] == "pos/seeker1" and "spheres" in pos and "cubes" not in pos
+    assert pos["id"] == "pos/seeker1" and len(pos["spheres"]) == 1 and pos["cubes"] == []
     centre = pos["spheres"][0]["pose"]["position"]
     assert (centre["x"], centre["y"]) == (15.0, 27.0)
     line = path["lines"][0]
