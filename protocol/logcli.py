@@ -217,9 +217,20 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 def _cmd_export_tlog(args: argparse.Namespace) -> int:
     contents = read_log(args.file)
-    n = export_tlog(contents.records, args.out)
+    raw = contents.metadata.get("start_unix_ns")
+    try:
+        start = None if raw is None else int(raw)  # int(), not float(): ns since 1970 need 61 bits
+    except ValueError:
+        raise UserError(f"wire log {contents.path}: metadata start_unix_ns={raw!r} is not an integer") from None
+    if start is not None and start < 0:
+        raise UserError(f"wire log {contents.path}: metadata start_unix_ns={raw!r} is negative")
+    n = export_tlog(contents.records, args.out, start_unix_ns=start or 0)
     note = "" if contents.complete else " (input incomplete: complete chunks only)"
-    print(f"wrote {n} MAVLink frames to {args.out}{note}")
+    if start is None:
+        when = "; the log records no wall-clock start (start_unix_ns), so frames are dated from 1970-01-01"
+    else:
+        when = f", dated from the run's start {contents.metadata.get('start_utc', start)}"
+    print(f"wrote {n} MAVLink frames to {args.out}{when}{note}")
     return 0
 
 

@@ -5,6 +5,10 @@ microseconds, then one raw MAVLink frame. pymavlink reads the low two bits of
 the timestamp as a link number, so they are cleared here (link 0): times are
 rounded down to a multiple of 4 µs. ``pymavlink.mavutil.mavlink_connection``
 reads the result directly.
+
+Tools (MAVExplorer, QGroundControl, mavlogdump) date a flight by these
+timestamps, so each is the run's wall-clock start (``start_unix_ns``, the wire
+log's ``start_unix_ns`` metadata) plus the frame's simulated log time.
 """
 from __future__ import annotations
 
@@ -18,15 +22,16 @@ from protocol.wirelog import MAVLINK2_ENCODING
 _LINK_MASK = ~0x3
 
 
-def tlog_timestamp_us(log_time_ns: int) -> int:
-    """The tlog timestamp of a log time: µs, link bits (low 2) zero."""
-    if log_time_ns < 0:
-        raise ValueError(f"log time must be >= 0 ns, got {log_time_ns}")
-    return (int(log_time_ns) // 1000) & _LINK_MASK
+def tlog_timestamp_us(log_time_ns: int, start_unix_ns: int = 0) -> int:
+    """The tlog timestamp of a log time: µs since the Unix epoch, link bits (low 2) zero."""
+    if log_time_ns < 0 or start_unix_ns < 0:
+        raise ValueError(f"log time and start must be >= 0 ns, got {log_time_ns}, {start_unix_ns}")
+    return ((int(start_unix_ns) + int(log_time_ns)) // 1000) & _LINK_MASK
 
 
-def export_tlog(records: Iterable, out_path: str | os.PathLike) -> int:
-    """Write the ``mavlink2`` records (``(topic, encoding, log_time_ns, step, data)``) as a tlog.
+def export_tlog(records: Iterable, out_path: str | os.PathLike, start_unix_ns: int = 0) -> int:
+    """Write the ``mavlink2`` records (``(topic, encoding, log_time_ns, step, data)``) as a tlog,
+    dated from ``start_unix_ns`` (the run's wall-clock start).
 
     Records are written in log-time order (stable, so frames logged at the same
     time keep their order); other encodings are skipped. Returns the number
@@ -43,6 +48,6 @@ def export_tlog(records: Iterable, out_path: str | os.PathLike) -> int:
         raise UserError(f"export-tlog: cannot write {out_path}: {exc.strerror}") from None
     with out:
         for log_time_ns, data in frames:
-            out.write(struct.pack(">Q", tlog_timestamp_us(log_time_ns)))
+            out.write(struct.pack(">Q", tlog_timestamp_us(log_time_ns, start_unix_ns)))
             out.write(data)
     return len(frames)

@@ -38,11 +38,9 @@ def parse_home(text: str) -> tuple[float, float, float]:
 
 
 def scenario_cell_frame(sc, home: tuple[float, float, float] = DEFAULT_HOME) -> CellFrame:
-    """The :class:`CellFrame` of a scenario: its map's resolution and origin, home at the map frame origin."""
-    from sim_vehicles.mapio import load_map
-
-    grid = load_map(sc.map_path)
-    return CellFrame(sc.width, sc.height, float(grid.resolution), (float(grid.origin[0]), float(grid.origin[1])),
+    """The :class:`CellFrame` of a scenario: its map's resolution and origin (moved by a crop to the
+    known area), home at the map frame origin."""
+    return CellFrame(sc.width, sc.height, float(sc.map_resolution), (float(sc.map_origin[0]), float(sc.map_origin[1])),
                      home_lat_deg=home[0], home_lon_deg=home[1], home_alt_m=home[2])
 
 

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import re
+import sys
 from pathlib import Path
 
 from services.processes.launch_plan import DEFAULT_RUN_ID, TOPOLOGIES, _local_argv, format_plan, plan, reconcile_restarts
@@ -37,9 +39,21 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
     specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
              for s in plan(args, topology="local")]
-    with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
-                    max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"}) as sup:
-        rc = sup.wait()
+    clock_extra = ["--progress"]
+    if getattr(args, "foxglove", None) is not None:
+        from services.runtime.live import parse_address
+
+        host, port = parse_address(args.foxglove)  # a bad address fails here, before anything starts
+        clock_extra += ["--foxglove", f"{host}:{port}"]
+    specs = [replace(s, argv=[*s.argv, *clock_extra]) if s.name == "clock" else s for s in specs]
+    progress = ProgressOut(sys.stdout)
+    try:
+        with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
+                        max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"},
+                        stdout=progress) as sup:
+            rc = sup.wait()
+    finally:
+        progress.end()
     result = out / "result.json"
     if rc == 0 and result.exists():
         from services.experiments.tables import table1
@@ -53,6 +67,50 @@ def cmd_launch(args: argparse.Namespace) -> int:
             print("restarts: " + ", ".join(f"{r['process']} (step {r['step']})" for r in data["restarts"]))
         return 0 if data.get("all_reached", False) else 1
     return rc
+
+
+PROGRESS_RE = re.compile(r"^\[clock\] clock: progress step=(\d+) max=(\d+) done=(\d+)/(\d+) cells=(\d+) bits=(\d+)$")
+
+
+def progress_text(line: str) -> str | None:
+    """The progress line of a clock's ``clock: progress ...`` output line; None for any other line."""
+    m = PROGRESS_RE.match(line)
+    if m is None:
+        return None
+    k, n, done, r, cells, bits = m.groups()
+    return f"step {k} of at most {n}: {done}/{r} seekers done, {cells} cells / {bits} bits sent"
+
+
+class ProgressOut:
+    """The launcher's output: children's lines as they come, the clock's progress lines as one
+    line rewritten in place when ``stream`` is a terminal, and not at all when it is not (a log)."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._shown = 0
+
+    def write(self, text: str) -> None:
+        for line in text.splitlines():
+            shown = progress_text(line)
+            if shown is not None:
+                if self.tty:
+                    self.stream.write("\r" + shown.ljust(self._shown))
+                    self._shown = len(shown)
+                continue
+            if self._shown:
+                self.stream.write("\r" + " " * self._shown + "\r")
+                self._shown = 0
+            self.stream.write(line + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def end(self) -> None:
+        if self._shown:
+            self.stream.write("\n")
+            self._shown = 0
+        self.stream.flush()
 
 
 def _non_negative_int(text: str) -> int:
@@ -78,6 +136,9 @@ def register(sub) -> None:
                    help="abort the run after S seconds of wall time (default: no limit)")
     p.add_argument("--grace-s", type=float, default=5.0, metavar="S",
                    help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
+    from services.commands.scenario_args import add_foxglove_arg
+
+    add_foxglove_arg(p)
     p.add_argument("--max-restarts", type=_non_negative_int, default=3, metavar="N",
                    help="restart a service or vehicle that dies up to N times, from its checkpoint "
                         "(default: %(default)s; the clock is never restarted)")

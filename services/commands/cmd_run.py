@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from protocol.errors import UserError
-from services.commands.scenario_args import add_scenario_args, resolve_scenario
+from services.commands.scenario_args import add_foxglove_arg, add_scenario_args, resolve_scenario
 from services.core.scenario import FRAMEWORK_LABELS, scenario_b0
 from services.runtime.runs import run_one
 
@@ -16,7 +16,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     sc, team, budget = resolve_scenario(args)
     out = Path(args.out)
-    res = run_one(sc, args.framework, budget, team, args.trial, out)
+    live = None
+    if getattr(args, "foxglove", None) is not None:
+        from services.runtime.live import FoxgloveLive, parse_address
+
+        live = FoxgloveLive(*parse_address(args.foxglove))
+        print(f"foxglove: live view at {live.url}", flush=True)
+    try:
+        res = run_one(sc, args.framework, budget, team, args.trial, out, live=live)
+    finally:
+        if live is not None:
+            live.close()
     label = FRAMEWORK_LABELS[args.framework]
     fig = draw_frames([(label, res)], out / "frames.png", phi_obs=sc.params.phi_obs, phi_max=sc.params.phi_max)
     print(table1([(label, res)]))
@@ -82,6 +92,7 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="run one scenario in-process and write result.json")
     add_scenario_args(p)
     p.add_argument("--out", required=True, help="output directory")
+    add_foxglove_arg(p)
     p.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="the default scenario under UI, FI1 and MILP1, as the paper's Table 1")

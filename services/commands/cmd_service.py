@@ -108,13 +108,24 @@ def cmd_clock(args: argparse.Namespace) -> int:
     with _bus(args) as bus:
         import time
 
+        start_unix_ns = time.time_ns()  # the run's wall-clock start, read here at the adapter
+        live = None
+        if args.foxglove is not None:
+            from services.runtime.live import FoxgloveLive, parse_address
+
+            live = FoxgloveLive(*parse_address(args.foxglove), start_unix_ns=start_unix_ns)
+            print(f"foxglove: live view at {live.url}", flush=True)
         clock = ClockService(spec, bus, Path(args.out), timeout_s=args.timeout_s, wire_log=not args.no_wire_log,
-                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep)
+                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep,
+                             live=live, start_unix_ns=start_unix_ns, progress=args.progress)
         print(f"clock ready: run {spec.run_id}, {len(spec.agents)} agent(s)", flush=True)
         try:
             res = clock.run()
         except ServiceError as exc:
             raise UserError(str(exc)) from None
+        finally:
+            if live is not None:
+                live.close()
     if "timing" in res.extra:
         t = res.extra["timing"]
         print(f"free-running at {t['rate_hz']} Hz: {t['ticks']} ticks, jitter mean {t['jitter_ms_mean']} ms, "
@@ -178,6 +189,10 @@ def register(sub) -> None:
     add_common(c)
     c.add_argument("--out", required=True, help="output directory")
     c.add_argument("--no-wire-log", action="store_true", help="do not write wire.mcap")
+    c.add_argument("--progress", action="store_true",
+                   help="print 'clock: progress step=K max=N done=D/R cells=C bits=B' after every step")
+    c.add_argument("--foxglove", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the wire log's channels live over Foxglove's WebSocket protocol (default 127.0.0.1:8765)")
     c.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                    help="free-running: tick at HZ on the wall clock (hardware in the loop) and report step "
                         "jitter; default: lockstep")

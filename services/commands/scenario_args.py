@@ -79,3 +79,10 @@ def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     team = trial_team(sc, args.trial, args.seed) if args.trial is not None else sc.team
     sc.links = link_plan(args, sc)
     return sc, team, budget
+
+
+def add_foxglove_arg(p: argparse.ArgumentParser) -> None:
+    """``--foxglove [HOST:PORT]`` of run and launch (services.runtime.live)."""
+    p.add_argument("--foxglove", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the wire log's channels live to the Foxglove app over its WebSocket protocol "
+                        "(Foxglove's SDK; default 127.0.0.1:8765)")

@@ -552,14 +552,21 @@ class ClockService:
 
     def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
                  wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None,
-                 log=None, progress_every: int = 10) -> None:
+                 log=None, progress_every: int = 10, live=None, start_unix_ns: int | None = None,
+                 progress: bool = False) -> None:
         """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
         free-running for hardware in the loop — tick k is due one period after tick
         k - 1's due time on the wall clock ``now`` (passed in); a step that overruns its
         period is counted and the schedule slips. Jitter = |tick time - due time|.
 
         ``log(line)`` gets one line per restart learnt of and ``step K recorded``
-        every ``progress_every`` steps (0: never); default: print to stdout."""
+        every ``progress_every`` steps (0: never); default: print to stdout.
+
+        ``live``: a sink for the wire log's channels (``services.runtime.live``); ``start_unix_ns``:
+        the run's wall-clock start, read by the caller, recorded in the log's metadata; ``progress``:
+        also log ``clock: progress step=K max=N done=D/R cells=C bits=B`` after every step (``flysend
+        launch`` shows it as a progress line)."""
+        self.progress = progress
         self._log = log if log is not None else (lambda line: print(line, flush=True))
         self.progress_every = progress_every
         self.restarts: list[dict] = []
@@ -578,12 +585,17 @@ class ClockService:
         self.writer = None
         if self.out is not None and wire_log:
             from protocol.wirelog import WireLogWriter
+            from services.runtime.recording import wall_metadata
             from services.runtime.runs import run_metadata
 
             self.out.mkdir(parents=True, exist_ok=True)
             self.writer = WireLogWriter(self.out / "wire.mcap",
-                                        metadata=run_metadata(spec.sc, spec.framework, spec.budget_cells,
-                                                              spec.trial, spec.run_id))
+                                        metadata={**run_metadata(spec.sc, spec.framework, spec.budget_cells,
+                                                                 spec.trial, spec.run_id),
+                                                  **wall_metadata(start_unix_ns)}, live=live)
+        from services.runtime.recording import BusViews
+
+        self.views = BusViews(spec.sc, spec.seeker_ids, spec.policy != "none", spec.cell_codec())
         self.step_wall_s: list[float] = []
         self._done_frames = 0  # frames taken from the step-report subscription
         self._tap_done = 0  # step-report frames the recorder's tap has delivered
@@ -613,6 +625,8 @@ class ClockService:
             frames.append((key, frame))
             self._tap_done += keys.parse_key(key)[0] == "done"
         if self.writer is None:
+            for key, frame in frames:
+                self.views.feed(key, frame)
             return
         for key, frame in frames:
             kind, agent = keys.parse_key(key)
@@ -624,6 +638,8 @@ class ClockService:
                     self.writer.log_report(key, report, step * STEP_NS, step)
             else:
                 self.writer.log_frame(key, frame, step * STEP_NS, step)
+                self.views.feed(key, frame)
+        self.views.log(self.writer, step)
         self.writer.end_step(step)
 
     def run(self) -> RunResult:
@@ -658,6 +674,9 @@ class ClockService:
                 self._record(step)
                 if self.progress_every and step % self.progress_every == 0:
                     self._log(f"clock: step {step} recorded")
+                if self.progress:
+                    self._log(f"clock: progress step={step + 1} max={max_steps} done={len(out & seekers)}/"
+                              f"{len(seekers)} cells={self.views.cells_sent} bits={self.views.cells_sent * spec.b0}")
                 if seekers <= out:
                     break
             self.ep.tick(step, RunState.FINISHED)

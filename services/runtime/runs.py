@@ -64,7 +64,8 @@ def run_metadata(sc: Scenario, framework: str, budget: int | None, trial, run_id
     return {"b0_bits": b0, "budget_bits": budget * b0 if policy == "milp" else None,
             "budget_cells": budget if policy == "milp" else None, "period_steps": sc.params.T,
             "map": sc.name, "framework": framework, "run_id": run_id, "trial": trial,
-            "width": sc.width, "height": sc.height, "version": flysend_version()}
+            "width": sc.width, "height": sc.height, "version": flysend_version(),
+            "map_offset": f"{sc.map_offset[0]},{sc.map_offset[1]}"}
 
 
 def flysend_version() -> str:
@@ -77,11 +78,15 @@ def flysend_version() -> str:
 
 
 def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | None, *,
-            wire_log: bool = True, fast: bool = False) -> RunResult:
-    """One in-process run through the real frames; writes result.json (and wire.mcap) to ``out``."""
+            wire_log: bool = True, fast: bool = False, live=None) -> RunResult:
+    """One in-process run through the real frames; writes result.json (and wire.mcap) to ``out``.
+
+    ``live``: a sink that also gets every wire-log channel and message (``services.runtime.live``).
+    """
     from services.runtime.recording import WireRecorder
 
     t0 = time.perf_counter()  # wall time is measured here, at the adapter, never in the algorithms
+    start_unix_ns = time.time_ns()  # the run's wall-clock start: dates the log (tlog export, live view)
     run_id = "run"
     recorder = None
     if out is not None and wire_log:
@@ -89,7 +94,10 @@ def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | 
         holder: list = []
         transport = make_transport(sc, framework, budget, team, run_id,
                                    on_reject=lambda *a: holder[0].on_reject(*a) if holder else None)
-        recorder = WireRecorder(out / "wire.mcap", run_metadata(sc, framework, budget, trial, run_id), transport)
+        if live is not None:
+            live.start_unix_ns = start_unix_ns
+        recorder = WireRecorder(out / "wire.mcap", run_metadata(sc, framework, budget, trial, run_id), transport,
+                                sc=sc, team=team, run_id=run_id, start_unix_ns=start_unix_ns, live=live)
         holder.append(recorder)
     else:
         transport = make_transport(sc, framework, budget, team, run_id, counting=fast)
