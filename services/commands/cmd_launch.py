@@ -33,18 +33,18 @@ def cmd_launch(args: argparse.Namespace) -> int:
         raise UserError(f"--run-id: {exc}") from None
     from protocol import checkpoint
 
-    out = Path(args.out)
-    state = out / "state"
-    checkpoint.clear(state)  # a restart must never load another run's state
-    # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
-    specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
-             for s in plan(args, topology="local")]
     clock_extra = ["--progress"]
     if getattr(args, "foxglove", None) is not None:
         from services.runtime.live import parse_address
 
         host, port = parse_address(args.foxglove)  # a bad address fails here, before anything starts
         clock_extra += ["--foxglove", f"{host}:{port}"]
+    out = Path(args.out)
+    state = out / "state"
+    checkpoint.clear(state)  # a restart must never load another run's state
+    # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
+    specs = [replace(s, argv=_local_argv(s.argv), env={**s.env, checkpoint.STATE_DIR_ENV: str(state.resolve())})
+             for s in plan(args, topology="local")]
     specs = [replace(s, argv=[*s.argv, *clock_extra]) if s.name == "clock" else s for s in specs]
     progress = ProgressOut(sys.stdout)
     try:

@@ -1,0 +1,140 @@
+"""`flysend launch --foxglove`: the live channels over Foxglove's WebSocket protocol, received by a
+plain WebSocket client (the `websockets` package; Foxglove's WebSocket protocol, which foxglove-sdk
+0.30 names ``foxglove.sdk.v1``, the successor of ``foxglove.websocket.v1``); the same
+launch's wire log validates and its tlog shows dated vehicles. Also the launcher's progress line."""
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jsonschema
+import pytest
+from websockets.sync.client import connect
+
+from foxglove_check import assert_reader_has_no_problems, validate_log
+from protocol import foxglove
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBPROTOCOL = "foxglove.sdk.v1"
+WANTED = ("/map/supporter", "/map/seeker/1", "/scene", "flysend/run/seeker/1/cells/FLYSEND_MAP_CELLS")
+
+
+def _live_client(url: str, got: dict, done: threading.Event) -> None:
+    """Subscribe to the WANTED topics as they are advertised; keep one message of each."""
+    with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=30, max_size=None) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        subs: dict[int, dict] = {}
+        while len(got) < len(WANTED):
+            msg = ws.recv(timeout=60)
+            if isinstance(msg, str):
+                op = json.loads(msg)
+                if op.get("op") == "advertise":
+                    new = [c for c in op["channels"] if c["topic"] in WANTED]
+                    for c in new:
+                        subs[len(subs) + 1] = c
+                    if new:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": sid, "channelId": c["id"]} for sid, c in subs.items() if c in new]}))
+            elif msg[0] == 0x01:  # message data: opcode, subscription id, log time, payload
+                sid, t = struct.unpack_from("<IQ", msg, 1)
+                c = subs[sid]
+                got.setdefault(c["topic"], (c, t, bytes(msg[13:])))
+    done.set()
+
+
+@pytest.fixture(scope="module")
+def launched(tmp_path_factory):
+    out = tmp_path_factory.mktemp("live")
+    t0 = time.time_ns()
+    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "launch", "--config",
+                             "configs/terrain32.yaml", "--framework", "milp1", "--foxglove", "127.0.0.1:0",
+                             "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    lines: list[str] = []
+    got: dict = {}
+    done = threading.Event()
+    client = None
+    for line in proc.stdout:
+        lines.append(line)
+        m = re.search(r"^\[clock\] foxglove: live view at (ws://127\.0\.0\.1:\d+)$", line.rstrip())
+        if m and client is None:
+            client = threading.Thread(target=_live_client, args=(m.group(1), got, done), daemon=True)
+            client.start()
+    rc = proc.wait(timeout=600)
+    if client is not None:
+        client.join(timeout=60)
+    return {"rc": rc, "out": out, "stdout": "".join(lines), "got": got, "done": done.is_set(), "t0": t0,
+            "t1": time.time_ns()}
+
+
+def test_live_channels_are_served_and_received(launched):
+    assert launched["rc"] == 0, launched["stdout"][-3000:]
+    assert launched["done"], f"received only {sorted(launched['got'])}"
+    for topic, (channel, t, payload) in launched["got"].items():
+        assert launched["t0"] <= t <= launched["t1"] + 10**12  # stamped from the run's wall-clock start
+        obj = json.loads(payload)
+        if topic.startswith("/map/"):
+            assert channel["schemaName"] == "foxglove.Grid" and channel["encoding"] == "json"
+            assert channel["schema"].encode() == foxglove.GRID_SCHEMA_BYTES
+            jsonschema.validate(obj, foxglove.GRID_SCHEMA)
+        elif topic == "/scene":
+            assert channel["schemaName"] == "foxglove.SceneUpdate"
+            jsonschema.validate(obj, foxglove.SCENE_UPDATE_SCHEMA)
+            assert {e["id"] for e in obj["entities"]} >= {"pos/supporter", "pos/seeker1"}
+        else:
+            assert channel["schemaName"] == "mavlink.FLYSEND_MAP_CELLS" and obj["seeker"] == 1
+
+
+def test_the_launch_log_validates_and_foxglove_reads_it(launched):
+    counts = validate_log(launched["out"] / "wire.mcap")
+    assert counts["foxglove.Grid"] > 0 and counts["foxglove.SceneUpdate"] > 0
+    assert counts["mavlink.FLYSEND_SENSOR_PATCH"] > 0 and counts["mavlink.GLOBAL_POSITION_INT"] > 0
+    assert_reader_has_no_problems(launched["out"] / "wire.mcap")
+
+
+def test_progress_line_is_quiet_when_stdout_is_not_a_terminal(launched):
+    assert "progress" not in launched["stdout"] and "of at most" not in launched["stdout"]
+    assert "clock: progress step=1 max=4096 done=0/3" in (launched["out"] / "logs" / "clock.log").read_text()
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_line_on_a_terminal():
+    from services.commands.cmd_launch import ProgressOut
+
+    tty = _Tty()
+    p = ProgressOut(tty)
+    p.write("[clock] clock: progress step=1 max=4096 done=0/3 cells=27 bits=459\n")
+    p.write("[clock] clock: progress step=2 max=4096 done=1/3 cells=54 bits=918\n")
+    p.write("[seeker1] seeker 1 done\n")
+    p.end()
+    text = tty.getvalue()
+    assert "\rstep 1 of at most 4096: 0/3 seekers done, 27 cells / 459 bits sent" in text
+    assert "\rstep 2 of at most 4096: 1/3 seekers done, 54 cells / 918 bits sent" in text
+    assert text.endswith("[seeker1] seeker 1 done\n")
+    plain = io.StringIO()
+    q = ProgressOut(plain)
+    q.write("[clock] clock: progress step=1 max=4096 done=0/3 cells=27 bits=459\n[x] y\n")
+    q.end()
+    assert plain.getvalue() == "[x] y\n"
+
+
+def test_a_bad_foxglove_address_is_one_line(capsys, tmp_path):
+    from services.commands.cli import main
+
+    assert main(["launch", "--config", "configs/terrain32.yaml", "--framework", "ui", "--foxglove", "localhost:x",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()
+    err = capsys.readouterr().err
+    assert "--foxglove" in err and err.count("\n") == 1
