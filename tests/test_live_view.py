@@ -52,12 +52,17 @@ def _live_client(url: str, got: dict, done: threading.Event) -> None:
 
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
-    out = tmp_path_factory.mktemp("live")
+    """The README's `flysend launch ... --foxglove` line, verbatim (its default 127.0.0.1:8765)."""
+    from test_readme_ecosystem import block, env
+
+    (line,) = [ln for ln in block("ecosystem-commands") if ln.startswith("flysend launch")]
+    assert "--foxglove --out out/live" in line
+    cwd = tmp_path_factory.mktemp("live")
+    (cwd / "configs").symlink_to(ROOT / "configs")
+    out = cwd / "out" / "live"
     t0 = time.time_ns()
-    proc = subprocess.Popen([sys.executable, "-m", "services.commands.cli", "launch", "--config",
-                             "configs/terrain32.yaml", "--framework", "milp1", "--foxglove", "127.0.0.1:0",
-                             "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = subprocess.Popen(["bash", "-c", line], cwd=cwd, env=env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     got: dict = {}
     done = threading.Event()
@@ -138,3 +143,16 @@ def test_a_bad_foxglove_address_is_one_line(capsys, tmp_path):
     assert not (tmp_path / "o").exists()
     err = capsys.readouterr().err
     assert "--foxglove" in err and err.count("\n") == 1
+
+
+def test_the_launch_tlog_is_dated_and_shows_every_vehicle(launched):
+    from test_readme_ecosystem import check_tlog
+
+    out = launched["out"]
+    p = subprocess.run([sys.executable, "-m", "services.commands.cli", "log", "export-tlog", str(out / "wire.mcap"),
+                        str(out / "run.tlog")], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert "dated from the run's start" in p.stdout
+    subprocess.run([sys.executable, "-m", "services.commands.cli", "dialect", "--install"], check=True,
+                   capture_output=True)
+    types = check_tlog(out / "run.tlog", launched["t0"], launched["t1"], {1, 2, 3, 4})
+    assert all({"HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"} <= types[s] for s in (1, 2, 3, 4))

@@ -144,3 +144,33 @@ def test_export_from_a_wire_log(tmp_path: Path) -> None:
 def test_unwritable_output(tmp_path: Path) -> None:
     with pytest.raises(UserError, match="no-such-dir"):
         export_tlog([], tmp_path / "no-such-dir" / "x.tlog")
+
+
+def test_frames_are_dated_from_the_runs_wall_clock_start(tmp_path: Path) -> None:
+    start = 1_765_000_000_123_456_789  # ns since 1970 (December 2025)
+    frame = common.MAVLink_heartbeat_message(2, 3, 81, 0, 4, 3).pack(_mav())
+    out = tmp_path / "dated.tlog"
+    export_tlog([("k", "mavlink2", 2_000_000_000, 2, frame)], out, start_unix_ns=start)
+    (msg,) = read_tlog(out)
+    assert msg._timestamp == pytest.approx((start + 2_000_000_000) / 1e9, abs=1e-5)
+    assert tlog_timestamp_us(0, start) & 3 == 0
+
+
+def test_export_tlog_command_dates_from_the_metadata(tmp_path: Path, capsys) -> None:
+    from protocol.wirelog import WireLogWriter
+    from services.commands.cli import main
+
+    meta = dict(b0_bits=17, budget_bits=None, period_steps=1, map="m", framework="fi", run_id="r", version="0",
+                start_unix_ns=1_765_000_000_000_000_000, start_utc="2025-12-06T05:46:40.000+00:00")
+    with WireLogWriter(tmp_path / "a.mcap", metadata=meta) as w:
+        w.log_frame("k", _pack("HEARTBEAT", {"type": 2, "autopilot": 0, "base_mode": 0, "custom_mode": 0,
+                                             "system_status": 4, "mavlink_version": 3}, 7), 10**9, 1)
+    assert main(["log", "export-tlog", str(tmp_path / "a.mcap"), str(tmp_path / "a.tlog")]) == 0
+    assert "dated from the run's start 2025-12-06T05:46:40.000+00:00" in capsys.readouterr().out
+    (msg,) = read_tlog(tmp_path / "a.tlog")
+    assert msg._timestamp == pytest.approx(1_765_000_001.0, abs=1e-5)
+    meta.pop("start_unix_ns")
+    with WireLogWriter(tmp_path / "b.mcap", metadata=meta) as w:
+        pass
+    assert main(["log", "export-tlog", str(tmp_path / "b.mcap"), str(tmp_path / "b.tlog")]) == 0
+    assert "no wall-clock start" in capsys.readouterr().out
