@@ -151,21 +151,6 @@ def schema_name(msg_name: str) -> str:
     return SCHEMA_PREFIX + msg_name
 
 
-_ABSENT = object()
-
-
-def _json_value(v):
-    """``v`` as JSON; :data:`_ABSENT` for a non-finite float or a float array holding one."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else _ABSENT
-    if isinstance(v, (bytes, bytearray)):
-        return list(v)
-    if isinstance(v, (list, tuple)):
-        out = [_json_value(x) for x in v]
-        return _ABSENT if any(x is _ABSENT for x in out) else out
-    return v
-
-
 class FrameDecoder:
     """Decodes one complete MAVLink 2 frame at a time with the generated flysend bindings
     (which hold common.xml's messages too). Signatures are not checked (there is no key
@@ -187,20 +172,32 @@ class FrameDecoder:
             return None
         obj = {HEADER_FIELD: {"sysid": msg.get_srcSystem(), "compid": msg.get_srcComponent(),
                               "seq": msg.get_seq(), "msgid": msgid, "signed": bool(msg.get_signed())}}
-        for name in msg.get_fieldnames():
+        for name, kind in _field_kinds(msgid):
             v = getattr(msg, name)
-            if isinstance(v, (bytes, bytearray)) and _field_base(msgid, name) == "char":
-                v = v.decode("utf-8", "replace").rstrip("\x00")
-            value = _json_value(v)
-            if value is not _ABSENT:
-                obj[name] = value
+            if kind == "int":
+                obj[name] = v
+            elif kind == "float":
+                if math.isfinite(v):
+                    obj[name] = v
+            elif kind == "char":
+                obj[name] = v.decode("utf-8", "replace").rstrip("\x00") if isinstance(v, (bytes, bytearray)) else v
+            elif kind == "ints":
+                obj[name] = list(v)
+            elif all(math.isfinite(x) for x in v):  # floats
+                obj[name] = list(v)
         return msg.get_type(), msgid, obj
 
 
 @lru_cache(maxsize=None)
-def _field_types(msgid: int) -> dict[str, str]:
-    return {f.name: f.type for f in _messages()[msgid].fields}
-
-
-def _field_base(msgid: int, name: str) -> str:
-    return _field_types(msgid).get(name, "")
+def _field_kinds(msgid: int) -> tuple[tuple[str, str], ...]:
+    """``(name, kind)`` in XML order; kind int, float, char, ints or floats (arrays)."""
+    out = []
+    for f in _messages()[msgid].fields:
+        if f.type == "char":
+            kind = "char"
+        elif f.type in _FLOATS:
+            kind = "floats" if f.array_length else "float"
+        else:
+            kind = "ints" if f.array_length else "int"
+        out.append((f.name, kind))
+    return tuple(out)

@@ -53,6 +53,6 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     # the wire log holds the vehicle links' traffic too (both directions of every vehicle)
     from protocol.wirelog_read import read_log
 
-    topics = {r.topic for r in read_log(tmp_path / "launch" / "wire.mcap").records}
+    topics = {r.topic for r in read_log(tmp_path / "launch" / "wire.mcap").records if r.encoding == "mavlink2"}
     n_vehicles = len(team.seekers) + (framework != "ui")
     assert len({t for t in topics if "/vehicle/" in t}) == 2 * n_vehicles

@@ -156,3 +156,40 @@ def test_the_launch_tlog_is_dated_and_shows_every_vehicle(launched):
                    capture_output=True)
     types = check_tlog(out / "run.tlog", launched["t0"], launched["t1"], {1, 2, 3, 4})
     assert all({"HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"} <= types[s] for s in (1, 2, 3, 4))
+
+
+def test_run_foxglove_serves_the_in_process_run_live(tmp_path):
+    """`flysend run --foxglove`'s sink (services.runtime.live) on an in-process run, a client already connected."""
+    from services.runtime.config import load_config
+    from services.runtime.live import FoxgloveLive
+    from services.runtime.runs import run_one
+
+    live = FoxgloveLive("127.0.0.1", 0)
+    got: dict = {}
+    done = threading.Event()
+    client = threading.Thread(target=_live_client, args=(live.url, got, done), daemon=True)
+    client.start()
+    sc = load_config(ROOT / "configs" / "terrain32.yaml")
+    try:
+        for _ in range(3):  # a 2-second run may end before the client has subscribed: run it again
+            run_one(sc, "milp1", 27, sc.team, None, tmp_path, live=live)
+            if done.wait(timeout=5):
+                break
+    finally:
+        live.close()
+    assert done.is_set(), sorted(got)
+    jsonschema.validate(json.loads(got["/scene"][2]), foxglove.SCENE_UPDATE_SCHEMA)
+    jsonschema.validate(json.loads(got["/map/supporter"][2]), foxglove.GRID_SCHEMA)
+
+
+def test_foxglove_addresses():
+    from protocol.errors import UserError
+    from services.runtime.live import parse_address
+
+    assert parse_address("") == ("127.0.0.1", 8765)
+    assert parse_address("127.0.0.1:9000") == ("127.0.0.1", 9000)
+    assert parse_address("9001") == ("127.0.0.1", 9001)
+    assert parse_address(":0") == ("127.0.0.1", 0)
+    for bad in ("localhost:1", "127.0.0.1:x", "127.0.0.1:70000"):
+        with pytest.raises(UserError, match="--foxglove"):
+            parse_address(bad)

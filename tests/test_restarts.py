@@ -189,6 +189,8 @@ def test_a_killed_recorder_fails_the_run_and_its_wire_log_keeps_every_complete_s
         # each active seeker its request, its REQUESTED and one map-cell message to it.
         got: dict[tuple, int] = {}
         for r in by_step[step]:
+            if r.encoding != "mavlink2":
+                continue  # the JSON channels: decoded twins, maps, scene, reports
             kind, ident = keys.parse_key(r.topic)
             if kind in ("tx", "rx"):
                 continue  # vehicle-link copies: the lockstep tick to a vehicle is not the clock's

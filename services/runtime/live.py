@@ -63,6 +63,7 @@ class FoxgloveLive:
         self.port = int(self.server.port)
         self.start_unix_ns = int(start_unix_ns)
         self._channels: dict[int, object] = {}
+        self._by_topic: dict[tuple, object] = {}
 
     @property
     def url(self) -> str:
@@ -70,13 +71,22 @@ class FoxgloveLive:
         return f"ws://{host}:{self.port}"
 
     def channel(self, cid: int, topic: str, encoding: str, schema_name: str, schema_data: bytes) -> None:
-        fg = self._foxglove
-        schema = fg.Schema(name=schema_name, encoding="jsonschema", data=schema_data) if schema_name else None
-        if schema is not None:
-            self._channels[cid] = fg.Channel(topic, message_encoding=encoding, schema=schema, context=self.context)
-        else:  # a raw channel without a schema, as in the MCAP file (the SDK's Channel wants one)
-            self._channels[cid] = self.context._create_channel(topic, message_encoding=encoding, schema=None,
-                                                               metadata=None)
+        """Advertise wire-log channel ``cid`` (a topic seen before, e.g. in an earlier run, is reused)."""
+        key = (topic, encoding, schema_name, schema_data)
+        ch = self._by_topic.get(key)
+        if ch is None:
+            fg = self._foxglove
+            if schema_name:
+                schema = fg.Schema(name=schema_name, encoding="jsonschema", data=schema_data)
+                ch = fg.Channel(topic, message_encoding=encoding, schema=schema, context=self.context)
+            else:  # a raw channel without a schema, as in the MCAP file (the SDK's Channel wants one)
+                ch = self.context._create_channel(topic, message_encoding=encoding, schema=None, metadata=None)
+            self._by_topic[key] = ch
+        self._channels[cid] = ch
+
+    def begin_run(self) -> None:
+        """A new wire log starts (its channel ids start again at 1)."""
+        self._channels.clear()
 
     def message(self, cid: int, log_time_ns: int, data: bytes) -> None:
         ch = self._channels.get(cid)
@@ -84,7 +94,8 @@ class FoxgloveLive:
             ch.log(bytes(data), log_time=self.start_unix_ns + int(log_time_ns))
 
     def close(self) -> None:
-        for ch in self._channels.values():
+        for ch in self._by_topic.values():
             ch.close()
         self._channels.clear()
+        self._by_topic.clear()
         self.server.stop()

@@ -62,7 +62,7 @@ class VehicleTelemetry:
     frame) packs the messages, so they are the bytes a launch's vehicles send.
     """
 
-    def __init__(self, sc, agents: dict[int, tuple[int, int]], run_id: str) -> None:
+    def __init__(self, sc, agents: dict[int, tuple[int, int]], run_id: str, signing_key: bytes | None = None) -> None:
         from protocol import keys
         from protocol.ids import agent_sysid
         from sim_vehicles.sitl import scenario_cell_frame
@@ -78,7 +78,8 @@ class VehicleTelemetry:
             v = SimVehicle(kind, agent_sysid(agent), world, start, p.n_h if agent == 0 else p.n_s, frame,
                            agent=agent, phi_max=p.phi_max)
             v.armed = True
-            self._vehicles[agent] = (v, VehicleFramer(v), keys.vehicle_rx_key(run_id, agent_sysid(agent)))
+            framer = VehicleFramer(v, signing_key=signing_key)  # signed as the launch's vehicles are, given a key
+            self._vehicles[agent] = (v, framer, keys.vehicle_rx_key(run_id, agent_sysid(agent)))
 
     def frames(self, step: int, positions: dict[int, tuple[int, int]]) -> list[tuple[str, bytes]]:
         now = float(step)  # the vehicles' boot clock: simulated seconds
@@ -95,7 +96,8 @@ class WireRecorder:
     """The in-process run's recorder (``services.runtime.runs.run_one``)."""
 
     def __init__(self, path: str | Path, metadata: dict, transport, *, grids: bool = True, sc=None, team=None,
-                 run_id: str = "run", start_unix_ns: int | None = None, live=None) -> None:
+                 run_id: str = "run", start_unix_ns: int | None = None, live=None,
+                 signing_key: bytes | None = None) -> None:
         self.writer = WireLogWriter(path, metadata={**metadata, **wall_metadata(start_unix_ns)}, live=live)
         self.transport = transport
         self.grids = grids
@@ -105,7 +107,7 @@ class WireRecorder:
             agents = {k: s for k, (s, _g) in enumerate(team.seekers, 1)}
             if metadata.get("framework") != "ui":  # UI runs no supporter
                 agents[0] = team.supporter
-            self.telemetry = VehicleTelemetry(sc, dict(sorted(agents.items())), run_id)
+            self.telemetry = VehicleTelemetry(sc, dict(sorted(agents.items())), run_id, signing_key)
 
     def on_reject(self, key: str, reason: str, frame: bytes) -> None:
         self.writer.log_rejection(key, reason, frame, self._step * STEP_NS, self._step)

@@ -96,8 +96,11 @@ def run_one(sc: Scenario, framework: str, budget: int, team, trial, out: Path | 
                                    on_reject=lambda *a: holder[0].on_reject(*a) if holder else None)
         if live is not None:
             live.start_unix_ns = start_unix_ns
+            live.begin_run()
+        signing = signing_config()
         recorder = WireRecorder(out / "wire.mcap", run_metadata(sc, framework, budget, trial, run_id), transport,
-                                sc=sc, team=team, run_id=run_id, start_unix_ns=start_unix_ns, live=live)
+                                sc=sc, team=team, run_id=run_id, start_unix_ns=start_unix_ns, live=live,
+                                signing_key=None if signing is None else signing.key)
         holder.append(recorder)
     else:
         transport = make_transport(sc, framework, budget, team, run_id, counting=fast)
