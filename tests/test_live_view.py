@@ -17,6 +17,7 @@ from pathlib import Path
 
 import jsonschema
 import pytest
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from foxglove_check import assert_reader_has_no_problems, validate_log
@@ -27,22 +28,47 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 WANTED = ("/map/supporter", "/map/seeker/1", "/scene", "flysend/run/seeker/1/cells/FLYSEND_MAP_CELLS")
 
 
-def _live_client(url: str, got: dict, done: threading.Event) -> None:
-    """Subscribe to the WANTED topics as they are advertised; keep one message of each."""
+def _live_client(url: str, got: dict, done: threading.Event, log: list | None = None) -> None:
+    """Subscribe to the WANTED topics as they are advertised; keep one message of each.
+
+    A subscription the server answers with "unknown channel" (the SDK can advertise a channel a
+    moment before it accepts subscriptions to it) is sent again with the next message that arrives."""
+    log = [] if log is None else log
     with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=30, max_size=None) as ws:
         assert ws.subprotocol == SUBPROTOCOL
         subs: dict[int, dict] = {}
+        retry: list[dict] = []
+
+        def subscribe(channels: list[dict]) -> None:
+            batch = []
+            for c in channels:
+                sid = len(subs) + 1
+                subs[sid] = c
+                batch.append({"id": sid, "channelId": c["id"]})
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": batch}))
+
         while len(got) < len(WANTED):
-            msg = ws.recv(timeout=60)
+            try:
+                msg = ws.recv(timeout=60)
+            except ConnectionClosed as exc:  # the run ended first: the test says what arrived
+                log.append(f"closed: {exc}")
+                return
+            if retry:
+                again = [c for c in retry if c["topic"] not in got]
+                retry.clear()
+                if again:
+                    subscribe(again)
             if isinstance(msg, str):
                 op = json.loads(msg)
+                if op.get("op") not in ("advertise", "unadvertise", "serverInfo"):
+                    log.append(msg[:300])  # e.g. a status message: shown if the test fails
+                    m = re.search(r"unknown channel: (\d+)", op.get("message", ""))
+                    if m:
+                        retry += [c for c in subs.values() if c["id"] == int(m.group(1))][:1]
                 if op.get("op") == "advertise":
                     new = [c for c in op["channels"] if c["topic"] in WANTED]
-                    for c in new:
-                        subs[len(subs) + 1] = c
                     if new:
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": sid, "channelId": c["id"]} for sid, c in subs.items() if c in new]}))
+                        subscribe(new)
             elif msg[0] == 0x01:  # message data: opcode, subscription id, log time, payload
                 sid, t = struct.unpack_from("<IQ", msg, 1)
                 c = subs[sid]
@@ -52,37 +78,39 @@ def _live_client(url: str, got: dict, done: threading.Event) -> None:
 
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
-    """The README's `flysend launch ... --foxglove` line, verbatim (its default 127.0.0.1:8765)."""
+    """The README's `flysend launch ... --foxglove` line, verbatim, on a free port (FOXGLOVE_PORT=0)."""
     from test_readme_ecosystem import block, env
 
     (line,) = [ln for ln in block("ecosystem-commands") if ln.startswith("flysend launch")]
-    assert "--foxglove --out out/live" in line
+    assert "--foxglove 127.0.0.1:${FOXGLOVE_PORT:-8765} --out out/live" in line
     cwd = tmp_path_factory.mktemp("live")
     (cwd / "configs").symlink_to(ROOT / "configs")
     out = cwd / "out" / "live"
     t0 = time.time_ns()
-    proc = subprocess.Popen(["bash", "-c", line], cwd=cwd, env=env(), stdout=subprocess.PIPE,
+    proc = subprocess.Popen(["bash", "-c", line], cwd=cwd, env={**env(), "FOXGLOVE_PORT": "0"}, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     got: dict = {}
+    client_log: list[str] = []
     done = threading.Event()
     client = None
     for line in proc.stdout:
         lines.append(line)
         m = re.search(r"^\[clock\] foxglove: live view at (ws://127\.0\.0\.1:\d+)$", line.rstrip())
         if m and client is None:
-            client = threading.Thread(target=_live_client, args=(m.group(1), got, done), daemon=True)
+            client = threading.Thread(target=_live_client, args=(m.group(1), got, done, client_log), daemon=True)
             client.start()
     rc = proc.wait(timeout=600)
     if client is not None:
         client.join(timeout=60)
     return {"rc": rc, "out": out, "stdout": "".join(lines), "got": got, "done": done.is_set(), "t0": t0,
+            "client_log": client_log,
             "t1": time.time_ns()}
 
 
 def test_live_channels_are_served_and_received(launched):
     assert launched["rc"] == 0, launched["stdout"][-3000:]
-    assert launched["done"], f"received only {sorted(launched['got'])}"
+    assert launched["done"], (sorted(launched["got"]), launched["client_log"][:20], launched["client_log"][-20:])
     for topic, (channel, t, payload) in launched["got"].items():
         assert launched["t0"] <= t <= launched["t1"] + 10**12  # stamped from the run's wall-clock start
         obj = json.loads(payload)
