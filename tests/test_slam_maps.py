@@ -163,3 +163,10 @@ def test_crop_keeps_every_known_cell_where_it_was(occ, res, yaw, ox, oy):
     assert known[0].any() and known[-1].any() and known[:, 0].any() and known[:, -1].any()
     filled = fill_unknown(cut, "free")
     assert (filled.occ >= 0).all()
+
+
+def test_another_configs_team_on_the_map_names_the_fix(tmp_path, capsys):
+    assert exit_code(["run", "--map", str(MAP), "--framework", "ui", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "give --trial K for a random team on it" in err and err.count("\n") == 1
+    assert exit_code(["run", "--map", str(MAP), "--trial", "0", "--framework", "ui", "--out", str(tmp_path / "o")]) == 0

@@ -179,7 +179,13 @@ def load_config(path: str | Path, map_override: str | Path | None = None, *, val
         team = Team((sup[0] - 1 - ox, sup[1] - 1 - oy),
                     [((s[0] - 1 - ox, s[1] - 1 - oy), (g[0] - 1 - ox, g[1] - 1 - oy)) for s, g in seekers])
         if validate_team:
-            check_team(team, occ, params.phi_obs)
+            try:
+                check_team(team, occ, params.phi_obs)
+            except ConfigError as exc:
+                if map_override is None:
+                    raise
+                raise ConfigError(f"{exc} (the config's team on the --map map: give --trial K for a random "
+                                  "team on it, or a config with a team for it)") from None
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     name = data.get("name") or path.stem
