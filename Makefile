@@ -16,9 +16,10 @@ $(BIN)/python:
 # 1.8 MB generated dialect (protocol/dialect/flysend_v20.py) and the rest; see README, Performance.
 COMPILE := protocol services sim_vehicles
 
-$(STAMP): $(BIN)/python pyproject.toml setup.py
+$(STAMP): $(BIN)/python pyproject.toml setup.py tests/foxglove_reader/package-lock.json
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	$(BIN)/python -m compileall -q $(COMPILE)
+	npm ci --prefix tests/foxglove_reader --no-audit --no-fund --silent
 	touch $(STAMP)
 
 install: $(STAMP)

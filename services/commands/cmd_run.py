@@ -7,7 +7,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from protocol.errors import UserError
-from services.commands.scenario_args import add_scenario_args, resolve_scenario
+from services.commands.scenario_args import add_foxglove_arg, add_scenario_args, resolve_scenario
 from services.core.scenario import FRAMEWORK_LABELS, scenario_b0
 from services.runtime.runs import run_one
 
@@ -20,7 +20,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     label = FRAMEWORK_LABELS[args.framework]
     with staged_out(out, getattr(args, "force", False)) as tmp:
-        res = run_one(sc, args.framework, budget, team, args.trial, tmp)
+        live = None
+        if getattr(args, "foxglove", None) is not None:
+            from services.runtime.live import FoxgloveLive, parse_address
+
+            live = FoxgloveLive(*parse_address(args.foxglove))
+            print(f"foxglove: live view at {live.url}", flush=True)
+        try:
+            res = run_one(sc, args.framework, budget, team, args.trial, tmp, live=live)
+        finally:
+            if live is not None:
+                live.close()
         draw_frames([(label, res)], tmp / "frames.png", phi_obs=sc.params.phi_obs, phi_max=sc.params.phi_max)
     print(table1([(label, res)]))
     print(f"result: {out / 'result.json'}  frames: {out / 'frames.png'}")
@@ -124,6 +134,7 @@ def register(sub) -> None:
     add_scenario_args(p)
     p.add_argument("--out", required=True, help="output directory (absent or empty, unless --force)")
     p.add_argument("--force", action="store_true", help="replace a non-empty --out (only once the new run is complete)")
+    add_foxglove_arg(p)
     p.set_defaults(func=cmd_run)
 
     d = sub.add_parser("demo", help="the default scenario under UI, FI1 and MILP1, as the paper's Table 1")

@@ -6,6 +6,7 @@ import argparse
 from services.commands.argtypes import nonneg_int, probability
 from services.core.scenario import FRAMEWORKS, Scenario
 from services.runtime.config import load_config, trial_team
+from sim_vehicles.mapio import UNKNOWN_POLICIES
 from services.core.scenario import scenario_b0
 
 DEFAULT_CONFIG = "configs/terrain32.yaml"
@@ -48,6 +49,12 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
     p.add_argument("--trial", type=nonneg_int, help="the K-th seeded random team instead of the config's team")
     p.add_argument("--seed", type=nonneg_int, help="base seed of the random teams (default: the config's)")
     p.add_argument("--map", help="a ROS map_server YAML to use instead of the config's map")
+    p.add_argument("--unknown", choices=UNKNOWN_POLICIES, default=None,
+                   help="the map's unknown cells (map_saver's grey 205) are occupied, free, or an error "
+                        "(default: the config's unknown:, else occupied)")
+    p.add_argument("--crop-known", action="store_true", default=None,
+                   help="cut the map to the smallest box holding its known cells (default: the config's "
+                        "crop_known:, else no); the config's team cells stay the map file's cells")
     f = p.add_argument_group("faulty links", "seeded radio faults on every link (default: the config's links:, "
                              "else perfect links as the paper assumes)")
     f.add_argument("--link-loss", type=probability, metavar="P", help="probability a frame is lost")
@@ -64,7 +71,8 @@ def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
 
     if getattr(args, "seed", None) is not None and args.trial is None:
         raise UserError("--seed: seeds the random teams of --trial; give --trial K too (or drop --seed)")
-    sc = load_config(args.config, args.map, validate_team=args.trial is None)
+    sc = load_config(args.config, args.map, validate_team=args.trial is None,
+                     unknown=getattr(args, "unknown", None), crop_known=getattr(args, "crop_known", None))
     b0 = scenario_b0(sc)
     if args.budget_bits is not None:
         budget = args.budget_bits // b0
@@ -78,3 +86,10 @@ def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     team = trial_team(sc, args.trial, args.seed) if args.trial is not None else sc.team
     sc.links = link_plan(args, sc)
     return sc, team, budget
+
+
+def add_foxglove_arg(p: argparse.ArgumentParser) -> None:
+    """``--foxglove [HOST:PORT]`` of run and launch (services.runtime.live)."""
+    p.add_argument("--foxglove", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the wire log's channels live to the Foxglove app over its WebSocket protocol "
+                        "(Foxglove's SDK; default 127.0.0.1:8765)")
