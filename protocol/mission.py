@@ -117,6 +117,43 @@ def _float_xy_to_int(frame: int, value: float, result: int, name: str) -> int:
     return v
 
 
+# Commands whose x / y / z (param5..7) are a position in the item's frame (common.xml MAV_CMD).
+POSITION_COMMANDS = frozenset({
+    16, 17, 18, 19, 21, 22, 31, 82, 84, 85, 94,   # NAV_WAYPOINT .. LOITER_TO_ALT, SPLINE, VTOL_TAKEOFF/LAND, PAYLOAD_PLACE
+    195,                                          # DO_SET_ROI_LOCATION
+    5001, 5002, 5003, 5004,                       # FENCE_POLYGON_VERTEX_* / FENCE_CIRCLE_* (z unused)
+    5100,                                         # NAV_RALLY_POINT
+})
+_FENCE_COMMANDS = frozenset({5001, 5002, 5003, 5004})
+_LAT_E7_MAX, _LON_E7_MAX = 90 * 10**7, 180 * 10**7
+
+
+def check_item(item: MissionItem) -> None:
+    """Raise :class:`InvalidItem` when an item names an impossible position (issue 14, item 5).
+
+    For a command that flies to (or names) a position (:data:`POSITION_COMMANDS`):
+    in a global frame the latitude ``x`` must lie in [-90, 90] degrees
+    (MAV_MISSION_INVALID_PARAM5_X) and the longitude ``y`` in [-180, 180]
+    (MAV_MISSION_INVALID_PARAM6_Y); in a global or local frame the altitude
+    / z must be finite (MAV_MISSION_INVALID_PARAM7; geofence vertices leave z
+    unused). Other commands carry parameters, not coordinates, in x/y/z, and
+    NaN there means "unset" (MAVSDK sends it), so they are not checked.
+    See https://mavlink.io/en/services/mission.html (MAV_MISSION_RESULT).
+    """
+    if item.command not in POSITION_COMMANDS:
+        return
+    if item.frame in GLOBAL_FRAMES:
+        if not -_LAT_E7_MAX <= item.x <= _LAT_E7_MAX:
+            raise InvalidItem(MISSION_INVALID_PARAM5_X,
+                              f"item {item.seq}: latitude {item.x / 1e7:g} deg is outside [-90, 90]")
+        if not -_LON_E7_MAX <= item.y <= _LON_E7_MAX:
+            raise InvalidItem(MISSION_INVALID_PARAM6_Y,
+                              f"item {item.seq}: longitude {item.y / 1e7:g} deg is outside [-180, 180]")
+    if (item.frame in GLOBAL_FRAMES or item.frame in LOCAL_FRAMES) and item.command not in _FENCE_COMMANDS \
+            and not math.isfinite(item.z):
+        raise InvalidItem(MISSION_INVALID_PARAM7, f"item {item.seq}: altitude / z is {item.z!r}")
+
+
 def _same_float(a: float, b: float) -> bool:
     return a == b or (math.isnan(a) and math.isnan(b))
 
@@ -448,9 +485,14 @@ class MissionServer:
                 return [self._ack(peer, MISSION_ACCEPTED, mtype)]
             # Not expecting items: the peer's transfer ended (cancelled or timed out).
             return [self._ack(peer, MISSION_ERROR, mtype)]
-        if mtype != t.mission_type or msg.seq > t.next_seq:
+        if mtype != t.mission_type:
             t.deadline = now + self.item_timeout_s
             return [self._request(t)]
+        if msg.seq > t.next_seq:
+            # Never requested (we ask for items in order): the spec's "item received out of
+            # sequence". The upload ends and the stored mission is kept.
+            self._transfer = None
+            return [self._ack(peer, MISSION_INVALID_SEQUENCE, mtype)]
         if msg.seq < t.next_seq:
             # A late answer to a request we already retried. Re-requesting here
             # would make the peer answer twice from now on; the pending request
@@ -461,6 +503,7 @@ class MissionServer:
             return [self._ack(peer, MISSION_UNSUPPORTED_FRAME, mtype)]
         try:
             item = MissionItem.from_msg(msg)
+            check_item(item)
         except InvalidItem as exc:
             self._transfer = None
             return [self._ack(peer, exc.result, mtype)]

@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as M
 from protocol.mission import (
     DEFAULT_ACCEPTED_FRAMES, FRAME_GLOBAL_RELATIVE_ALT, FRAME_GLOBAL_RELATIVE_ALT_INT,
     FRAME_LOCAL_ENU, FRAME_LOCAL_NED, FRAME_MISSION, MAV_CMD_NAV_WAYPOINT, RESULT_TIMEOUT,
-    InvalidItem, MissionClient, MissionItem, MissionServer, TransferState,
+    GLOBAL_FRAMES, InvalidItem, MissionClient, MissionItem, MissionServer, TransferState, check_item,
 )
 
 VEH, GCS, GCS2 = (1, 1), (255, 190), (254, 190)
@@ -241,16 +241,85 @@ def test_server_fails_after_five_lost_retries_and_keeps_old_mission(net, receive
 
 def test_server_out_of_sequence_items(net):
     v = Vehicle(net)
+    v.server.load(OLD)
     v.send(count(3), 0.0)
-    out = v.send(ITEMS[1].to_msg(M, *VEH), 0.1)      # skipped item 0
-    assert_msg(out[0], "MISSION_REQUEST_INT", seq=0)
-    assert_msg(v.send(ITEMS[0].to_msg(M, *VEH), 0.2)[0], "MISSION_REQUEST_INT", seq=1)
+    assert_msg(v.send(ITEMS[0].to_msg(M, *VEH), 0.1)[0], "MISSION_REQUEST_INT", seq=1)
     # A stale duplicate of item 0 is dropped without a reply.
-    assert v.send(ITEMS[0].to_msg(M, *VEH), 0.25) == []
-    assert_msg(v.send(ITEMS[2].to_msg(M, *VEH), 0.3)[0], "MISSION_REQUEST_INT", seq=1)
-    assert_msg(v.send(ITEMS[1].to_msg(M, *VEH), 0.4)[0], "MISSION_REQUEST_INT", seq=2)
-    assert_msg(v.send(ITEMS[2].to_msg(M, *VEH), 0.5)[0], "MISSION_ACK", type=M.MAV_MISSION_ACCEPTED)
+    assert v.send(ITEMS[0].to_msg(M, *VEH), 0.15) == []
+    # An item never requested (2 while 1 is asked for): the spec's MAV_MISSION_INVALID_SEQUENCE,
+    # and the upload ends with the old mission kept.
+    assert_msg(v.send(ITEMS[2].to_msg(M, *VEH), 0.2)[0], "MISSION_ACK", type=M.MAV_MISSION_INVALID_SEQUENCE)
+    assert not v.server.busy and v.server.items() == OLD and not v.server.new_mission
+    # The next upload starts afresh.
+    assert_msg(upload(v, ITEMS, 1.0), "MISSION_ACK", type=M.MAV_MISSION_ACCEPTED)
     assert v.server.items() == ITEMS
+
+
+BAD_ITEMS = [
+    # (what, item, expected MAV_MISSION_RESULT): issue 14 item 5 and the spec's MISSION_ACK codes.
+    ("latitude 214.7 deg", wp(1, lat=2147000000), M.MAV_MISSION_INVALID_PARAM5_X),
+    ("latitude -90.1 deg", wp(1, lat=-901000000), M.MAV_MISSION_INVALID_PARAM5_X),
+    ("longitude 180.5 deg", wp(1, lon=1805000000), M.MAV_MISSION_INVALID_PARAM6_Y),
+    ("NaN altitude", wp(1, alt=math.nan), M.MAV_MISSION_INVALID_PARAM7),
+    ("infinite altitude", wp(1, alt=math.inf), M.MAV_MISSION_INVALID_PARAM7),
+    ("NaN local z", replace(wp(1), frame=FRAME_LOCAL_NED, x=10000, y=20000, z=math.nan),
+     M.MAV_MISSION_INVALID_PARAM7),
+    ("takeoff at NaN altitude", replace(wp(1, alt=math.nan), command=22), M.MAV_MISSION_INVALID_PARAM7),
+    ("rally point at latitude 91", replace(wp(1, lat=910000000), command=5100), M.MAV_MISSION_INVALID_PARAM5_X),
+    ("an undefined frame", replace(wp(1), frame=99), M.MAV_MISSION_UNSUPPORTED_FRAME),
+]
+
+
+@pytest.mark.parametrize("what,bad,result", BAD_ITEMS, ids=[b[0] for b in BAD_ITEMS])
+def test_server_refuses_impossible_items_and_keeps_old_mission(net, what, bad, result):
+    v = Vehicle(net)
+    v.server.load(OLD)
+    v.send(count(3), 0.0)
+    v.send(ITEMS[0].to_msg(M, *VEH), 0.1)
+    out = v.send(bad.to_msg(M, *VEH), 0.2)
+    assert len(out) == 1
+    assert_msg(out[0], "MISSION_ACK", type=result, target_system=GCS[0])
+    assert not v.server.busy and v.server.items() == OLD and not v.server.new_mission
+
+
+def test_server_refuses_impossible_legacy_items(net):
+    v = Vehicle(net)
+    v.send(count(1), 0.0)
+    legacy = M.MAVLink_mission_item_message(*VEH, 0, FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                            0, 0, 0, 0, 214.7, 8.5, 20.0)
+    assert_msg(v.send(legacy, 0.1)[0], "MISSION_ACK", type=M.MAV_MISSION_INVALID_PARAM5_X)
+    assert v.server.items() == []
+
+
+def test_check_item_leaves_parameters_of_other_commands_alone():
+    # DO_CHANGE_SPEED (178) carries no position: NaN and huge x/y/z there are its parameters.
+    item = MissionItem(0, FRAME_GLOBAL_RELATIVE_ALT_INT, 178, 0, 1, 1.0, 5.0, -1.0, 0.0, 2**31 - 1, -(2**31), math.nan)
+    check_item(item)
+    # A geofence vertex leaves z unused.
+    check_item(replace(wp(0), command=5001, z=math.nan))
+    with pytest.raises(InvalidItem) as exc:
+        check_item(replace(wp(0), command=5001, y=-1800000001))
+    assert exc.value.result == M.MAV_MISSION_INVALID_PARAM6_Y
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(-(2**31), 2**31 - 1), st.integers(-(2**31), 2**31 - 1),
+       st.floats(width=32), st.sampled_from(sorted(GLOBAL_FRAMES)))
+def test_no_impossible_waypoint_is_ever_accepted(x, y, z, frame):
+    net = Net()
+    v = Vehicle(net)
+    item = MissionItem(0, frame, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0, x, y, z)
+    v.send(count(1), 0.0)
+    (reply,) = v.send(item.to_msg(M, *VEH), 0.1)
+    possible = abs(x) <= 900000000 and abs(y) <= 1800000000 and math.isfinite(z)
+    if frame not in DEFAULT_ACCEPTED_FRAMES:
+        assert reply.type == M.MAV_MISSION_UNSUPPORTED_FRAME
+    elif possible:
+        assert reply.type == M.MAV_MISSION_ACCEPTED
+    else:
+        assert reply.type in (M.MAV_MISSION_INVALID_PARAM5_X, M.MAV_MISSION_INVALID_PARAM6_Y,
+                              M.MAV_MISSION_INVALID_PARAM7)
+        assert v.server.items() == []
 
 
 def test_server_restarts_on_a_repeated_count(net):
@@ -381,7 +450,8 @@ def test_server_no_space_and_unsupported_frame_keep_old_mission(net):
 
 def test_server_nan_params_survive_upload_and_download(net):
     v = Vehicle(net)
-    items = [replace(ITEMS[0], param1=math.nan, param4=math.nan, z=math.nan)]
+    # z NaN on a command that carries no position (DO_CHANGE_SPEED); a waypoint's altitude must be finite.
+    items = [replace(ITEMS[0], param1=math.nan, param4=math.nan, z=math.nan, command=178)]
     upload(v, items)
     (stored,) = v.server.items()
     assert math.isnan(stored.param1) and math.isnan(stored.param4) and math.isnan(stored.z)
@@ -603,12 +673,21 @@ def run(net, client, server, first, now, rng=None, p_drop=0.0, bounded=True):
     raise AssertionError("transfer did not terminate")
 
 
+def _possible(item):
+    """Items a vehicle stores (impossible positions are refused: test_server_refuses_impossible_items...)."""
+    try:
+        check_item(item)
+    except InvalidItem:
+        return False
+    return True
+
+
 f32 = st.floats(width=32, allow_infinity=False)
 int32 = st.integers(-(2**31), 2**31 - 1)
 items_st = st.lists(st.builds(
     MissionItem, seq=st.just(0), frame=st.sampled_from(sorted(DEFAULT_ACCEPTED_FRAMES)),
     command=st.integers(0, 65535), current=st.integers(0, 1), autocontinue=st.integers(0, 1),
-    param1=f32, param2=f32, param3=f32, param4=f32, x=int32, y=int32, z=f32), max_size=20)
+    param1=f32, param2=f32, param3=f32, param4=f32, x=int32, y=int32, z=f32).filter(_possible), max_size=20)
 
 
 def expected_download(items, mtype):
