@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "services.commands.cmd_bench",
     "services.commands.cmd_bench_load",
     "services.commands.cmd_sitl",
+    "services.commands.cmd_conformance",
     "protocol.logcli",
 ]
 
