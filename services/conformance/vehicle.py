@@ -152,6 +152,7 @@ class VehicleChecker:
     armed_by_us: bool = False
     mission_by_us: bool = False
     intervals_changed: set[int] = field(default_factory=set)
+    mission_ok: bool = True
     flight: tuple[float, float] | None = None
     """(start, end) monotonic times of the mission flight."""
 
@@ -319,6 +320,7 @@ class VehicleChecker:
         self.add("command.unsupported", r == C.MAV_RESULT_UNSUPPORTED,
                  f"command {UNDEFINED_COMMAND} (defined nowhere) answered {_result(r)}; expected MAV_RESULT_UNSUPPORTED",
                  f"{CMD} (Command Protocol: MAV_RESULT_UNSUPPORTED for an unknown command)", t0=t0)
+        self.refused_not_accepted()
         if self.caps is not None and self.caps & C.MAV_PROTOCOL_CAPABILITY_COMMAND_INT:
             t0 = time.monotonic()
             r = self.command(C.MAV_CMD_REQUEST_MESSAGE, [C.MAVLINK_MSG_ID_AUTOPILOT_VERSION], via="int",
@@ -331,6 +333,21 @@ class VehicleChecker:
         else:
             self.add("command.command_int", True, "COMMAND_INT not advertised in AUTOPILOT_VERSION: not required",
                      f"{CMD} (COMMAND_INT and COMMAND_LONG)")
+
+    def refused_not_accepted(self) -> None:
+        """MISSION_START with no mission (cleared first) cannot be carried out: it must not claim ACCEPTED."""
+        t0 = time.monotonic()
+        self.mission_by_us = True
+        cl = self.mission_op(lambda mc, now: mc.start_clear(now), timeout_s=10.0)
+        if cl.result != C.MAV_MISSION_ACCEPTED:
+            self.add("command.refused_not_accepted", True, f"not run: the mission could not be cleared first "
+                     f"({_mission_result(cl.result)})", CMD)
+            return
+        r = self.command(C.MAV_CMD_MISSION_START, [0, 0], name="MISSION_START (no mission)")
+        self.add("command.refused_not_accepted", r not in (None, C.MAV_RESULT_ACCEPTED),
+                 f"MISSION_START with no mission on the vehicle answered {_result(r)}: "
+                 + ("a command that cannot be carried out must not claim ACCEPTED" if r == C.MAV_RESULT_ACCEPTED
+                    else "refused, as it must be"), f"{CMD} (MAV_RESULT: ACCEPTED means executed)", t0=t0)
 
     def command_summary(self) -> None:
         missing = [s for s in self.sent if s.result is None]
@@ -363,18 +380,33 @@ class VehicleChecker:
         self.mission_by_us = True
         return self.mission_op(lambda mc, now: mc.start_upload(items, now))
 
+    def mission_supported(self) -> bool:
+        """MISSION_REQUEST_LIST (3 attempts, 1.5 s each): does the vehicle speak the mission protocol at all?"""
+        t0 = time.monotonic()
+        got = None
+        for _ in range(3):
+            since = time.monotonic()
+            self.conn.send(C.MAVLink_mission_request_list_message(*self.target, 0))
+            got = self.wait_msg("MISSION_COUNT", 1.5, since)
+            if got is not None:
+                break
+        if got is not None and got.count:
+            self.conn.send(C.MAVLink_mission_ack_message(*self.target, C.MAV_MISSION_OPERATION_CANCELLED, 0))
+        self.mission_ok = got is not None
+        self.add("mission.supported", self.mission_ok,
+                 f"MISSION_REQUEST_LIST answered by MISSION_COUNT {got.count}" if got is not None else
+                 "no MISSION_COUNT for MISSION_REQUEST_LIST after 3 attempts: the vehicle does not answer the mission "
+                 "protocol (the rest of the mission checks are not run)", f"{MIS} (Download a Mission from the Vehicle)",
+                 t0=t0)
+        return self.mission_ok
+
     def mission_checks(self) -> None:
+        if not self.mission_supported():
+            return
         t0 = time.monotonic()
         cl = self.mission_op(lambda mc, now: mc.start_clear(now))
         self.add("mission.clear", cl.result == C.MAV_MISSION_ACCEPTED,
                  f"MISSION_CLEAR_ALL answered {_mission_result(cl.result)}", f"{MIS} (Clear Missions)", t0=t0)
-        if self.want("command"):
-            t0 = time.monotonic()
-            r = self.command(C.MAV_CMD_MISSION_START, [0, 0], name="MISSION_START (no mission)")
-            self.add("command.refused_not_accepted", r not in (None, C.MAV_RESULT_ACCEPTED),
-                     f"MISSION_START with no mission on the vehicle answered {_result(r)}: "
-                     + ("a command that cannot be carried out must not claim ACCEPTED" if r == C.MAV_RESULT_ACCEPTED
-                        else "refused, as it must be"), f"{CMD} (MAV_RESULT: ACCEPTED means executed)", t0=t0)
         t0 = time.monotonic()
         items = self.plan()
         up = self.upload(items)
@@ -549,6 +581,8 @@ class VehicleChecker:
             for name, group in (("command.arm", "command"), ("mission.item_reached", "mission")):
                 if self.want(group):
                     self.add(name, True, "not run (--no-arm)", CMD if group == "command" else MIS)
+            return
+        if not self.mission_ok:
             return
         items = self.plan()
         t0 = time.monotonic()
@@ -874,7 +908,7 @@ class VehicleChecker:
                     self.command(C.MAV_CMD_COMPONENT_ARM_DISARM, [0, force], name="DISARM (cleanup)", attempts=2)
                     self.conn.pump(2.0, lambda: self.armed() is False)
             mission_left = None
-            if self.mission_by_us:
+            if self.mission_by_us and self.mission_ok:
                 cl = self.mission_op(lambda mc, now: mc.start_clear(now), timeout_s=8.0)
                 notes.append(f"mission clear {_mission_result(cl.result)}")
                 t1 = time.monotonic()
