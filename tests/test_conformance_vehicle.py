@@ -188,10 +188,12 @@ def test_never_leaves_the_vehicle_armed_or_in_a_mission(monkeypatch):
     (["udpin:127.0.0.1:14550", "--json", "/"], "is a directory"),
     (["udpin:127.0.0.1:14550", "--signing-key-file", "/nonexistent/key"], "signing key file"),
 ])
-def test_bad_input_is_one_line_and_exit_2(args, needle):
-    res = subprocess.run([sys.executable, "-m", "services.commands.cli", "conformance", "vehicle", *args],
-                         capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=30)
-    assert res.returncode == 2 and needle in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
+    from services.commands.cli import main
+
+    assert main(["conformance", "vehicle", *args]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_the_probe_command_and_frame_are_undefined():
