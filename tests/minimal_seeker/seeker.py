@@ -83,10 +83,9 @@ class Seeker:
         self.keys = {"tick": f"{pre}/clock/tick", "done": f"{pre}/clock/done/{self.k}", "sup_done": f"{pre}/clock/done/0",
                      "request": f"{pre}/seeker/{self.k}/request", "cells": f"{pre}/seeker/{self.k}/cells",
                      "ack": f"{pre}/seeker/{self.k}/ack", "report": f"{pre}/report/{self.k}"}
-        # Bus: one packer (signing timestamps a counter from 1, §8), one parser for every sender.
+        # Bus: one packer (signing timestamps a counter from 1, §8), one parser per key (replay windows, §8).
         self.bus_out = d.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION)
-        self.bus_in = d.MAVLink(None)
-        self.bus_in.robust_parsing = True
+        self.bus_in = {}
         # Vehicle link: the same ids, wall-clock signing timestamps (§7, §8).
         self.veh_out = d.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION)
         self.veh_in = d.MAVLink(None)
@@ -95,8 +94,7 @@ class Seeker:
             for mav, ts in ((self.bus_out, 1), (self.veh_out, int((time.time() - SIGNING_EPOCH) * 100_000))):
                 mav.signing.secret_key, mav.signing.sign_outgoing = self.key, True
                 mav.signing.link_id, mav.signing.timestamp = 0, ts
-            for mav in (self.bus_in, self.veh_in):
-                mav.signing.secret_key = self.key  # unsigned and wrongly signed frames are dropped
+            self.veh_in.signing.secret_key = self.key  # unsigned and wrongly signed frames are dropped
         self.inbox: queue.Queue = queue.Queue()
         self.parts: dict = {}
 
@@ -125,9 +123,15 @@ class Seeker:
     def send_bus(self, name: str, msg) -> None:
         self.publish(name, msg.pack(self.bus_out))
 
-    def bus_messages(self, frame: bytes) -> list:
+    def bus_messages(self, key: str, frame: bytes) -> list:
+        parser = self.bus_in.get(key)
+        if parser is None:
+            parser = self.bus_in[key] = self.d.MAVLink(None)
+            parser.robust_parsing = True
+            if self.key is not None:
+                parser.signing.secret_key = self.key  # unsigned and wrongly signed frames are dropped
         try:
-            return [m for m in self.bus_in.parse_buffer(frame) or [] if m.get_type() != "BAD_DATA"]
+            return [m for m in parser.parse_buffer(frame) or [] if m.get_type() != "BAD_DATA"]
         except Exception:  # noqa: BLE001 - a bad frame is dropped
             return []
 
@@ -305,11 +309,11 @@ class Seeker:
         while True:
             key, frame = self.inbox.get(timeout=60)
             if key != self.keys["tick"]:
-                for m in self.bus_messages(frame):
+                for m in self.bus_messages(key, frame):
                     if m.get_type() == "FLYSEND_MAP_CELLS" and m.seeker == self.k:
                         self.on_cells(m)
                 continue
-            for tick in [m for m in self.bus_messages(frame) if m.get_type() == "FLYSEND_STEP"]:
+            for tick in [m for m in self.bus_messages(key, frame) if m.get_type() == "FLYSEND_STEP"]:
                 if tick.state != RUNNING:
                     return self.report()
                 k = tick.step
@@ -337,7 +341,7 @@ class Seeker:
         """Merge map cells until the supporter's FLYSEND_STEP_DONE(0, k, OK) (§5, step 4)."""
         while True:
             key, frame = self.inbox.get(timeout=60)
-            for m in self.bus_messages(frame):
+            for m in self.bus_messages(key, frame):
                 t = m.get_type()
                 if t == "FLYSEND_MAP_CELLS" and key == self.keys["cells"] and m.seeker == self.k:
                     self.on_cells(m)
