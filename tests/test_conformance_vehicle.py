@@ -35,7 +35,8 @@ FIXTURE = ROOT / "tests" / "conformance_fixtures" / "broken_vehicle.py"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 KNOWN_SITL_GAPS = {
-    # The SITL reports zero velocities while it moves one cell per step (the hil-gcs branch adds them).
+    # The SITL reports zero velocities while it moves one cell per step (the hil-gcs branch adds them;
+    # once merged this set is empty and the SITL passes every check).
     "telemetry.velocity_matches_motion",
 }
 
@@ -94,7 +95,7 @@ def test_sitl_uav_conforms(tmp_path):
     finally:
         stop(proc)
     check_outputs(rc, report, junit, table)
-    assert failed(report) == KNOWN_SITL_GAPS, table
+    assert failed(report) <= KNOWN_SITL_GAPS, table
     names = {c["name"] for c in report["checks"]}
     for group in ("heartbeat", "command", "mission", "param", "telemetry"):
         assert any(n.startswith(group + ".") for n in names), group
@@ -111,7 +112,7 @@ def test_sitl_ugv_conforms_with_signing(tmp_path):
     finally:
         stop(proc)
     check_outputs(rc, report, junit, table)
-    assert failed(report) == KNOWN_SITL_GAPS, table
+    assert failed(report) <= KNOWN_SITL_GAPS, table
     signing = {c["name"]: c["passed"] for c in report["checks"] if c["name"].startswith("signing.")}
     assert signing == {"signing.vehicle_signs": True, "signing.signed_accepted": True,
                        "signing.unsigned_refused": True, "signing.wrong_key_refused": True,

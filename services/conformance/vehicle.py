@@ -628,6 +628,7 @@ class VehicleChecker:
             self.motion_checks()
         t0 = time.monotonic()
         self.hold()
+        self.land_if_flying()
         r = self.command(C.MAV_CMD_COMPONENT_ARM_DISARM, [0], name="DISARM")
         t_ack = time.monotonic()
         off = self.conn.pump(2.0, lambda: self.armed() is False)
@@ -643,6 +644,24 @@ class VehicleChecker:
         if hb is not None and hb.autopilot == C.MAV_AUTOPILOT_PX4:
             self.command(C.MAV_CMD_DO_SET_MODE, [C.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3],
                          name="DO_SET_MODE AUTO_LOITER (hold)", attempts=2)
+
+    def flying(self) -> bool:
+        """In the air: EXTENDED_SYS_STATE says so, or (without it) more than 1 m above home."""
+        ess = self.last("EXTENDED_SYS_STATE")
+        if ess is not None and ess.landed_state != C.MAV_LANDED_STATE_UNDEFINED:
+            return ess.landed_state != C.MAV_LANDED_STATE_ON_GROUND
+        g = self.last("GLOBAL_POSITION_INT")
+        return g is not None and g.relative_alt > 1000
+
+    def land_if_flying(self, timeout_s: float = 40.0) -> None:
+        """MAV_CMD_NAV_LAND where it is, and wait until it is on the ground (or disarmed): a vehicle is
+        never disarmed in the air."""
+        if self.armed() is not True or not self.flying():
+            return
+        nan = math.nan
+        r = self.command(C.MAV_CMD_NAV_LAND, [0, 0, 0, nan, nan, nan, nan], name="NAV_LAND (cleanup)", attempts=2)
+        if r == C.MAV_RESULT_ACCEPTED:  # (refused: the vehicle cannot land on command; disarm is tried as is)
+            self.conn.pump(timeout_s, lambda: self.armed() is False or not self.flying())
 
     def motion_checks(self) -> None:
         assert self.flight is not None
@@ -902,9 +921,10 @@ class VehicleChecker:
                 self.restore_intervals()
             if self.armed_by_us or self.armed():
                 self.hold()
+                self.land_if_flying()
                 for force in (0, 21196):  # 21196: MAV_CMD_COMPONENT_ARM_DISARM's "force" magic
-                    if self.armed() is False:
-                        break
+                    if self.armed() is False or (force and self.flying()):
+                        break  # never force a vehicle in the air
                     self.command(C.MAV_CMD_COMPONENT_ARM_DISARM, [0, force], name="DISARM (cleanup)", attempts=2)
                     self.conn.pump(2.0, lambda: self.armed() is False)
             mission_left = None

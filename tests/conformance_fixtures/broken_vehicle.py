@@ -57,6 +57,8 @@ def float_cast_bytewise() -> None:
         return m
 
     V.SimVehicle.autopilot_version = autopilot_version
+    if hasattr(V, "param_to_wire"):  # a vehicle that encodes bytewise: make it C-cast instead
+        V.param_to_wire = lambda value, ptype: float(value)
 
 
 def unsigned_accepted() -> None:
