@@ -604,6 +604,11 @@ class VehicleChecker:
                      f"{CMD} (MAV_RESULT_ACCEPTED: executed); {HB} (base_mode)", t0=t0)
         if not seen:
             return
+        if self.want("telemetry"):
+            # Positions at 10 Hz during the flight, as a ground station asks (restored afterwards).
+            for msgid in (C.MAVLINK_MSG_ID_LOCAL_POSITION_NED, C.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+                self.intervals_changed.add(msgid)
+                self.command(C.MAV_CMD_SET_MESSAGE_INTERVAL, [msgid, 100_000], name="SET_MESSAGE_INTERVAL 10 Hz")
         t0 = time.monotonic()
         start = time.monotonic()
         r = self.command(C.MAV_CMD_MISSION_START, [0, 0], name="MISSION_START")
@@ -626,6 +631,7 @@ class VehicleChecker:
                      f"{MIS} (Monitor Mission Progress: MISSION_ITEM_REACHED)", t0=t0)
         if self.want("telemetry"):
             self.motion_checks()
+            self.restore_intervals()
         t0 = time.monotonic()
         self.hold()
         self.land_if_flying()
@@ -664,47 +670,70 @@ class VehicleChecker:
             self.conn.pump(timeout_s, lambda: self.armed() is False or not self.flying())
 
     def motion_checks(self) -> None:
+        """Positions against each other and velocities against motion, over the mission flight.
+
+        Samples are paired by ``time_boot_ms`` (the same clock in both messages, within 150 ms); the
+        local and the global displacement from the first pair must agree, and so must relative_alt
+        and -z; the reported velocity, integrated between consecutive samples, must account for the
+        motion: the position minus the integrated velocity since the start stays within 1.5 m (or a
+        quarter of the path; a vehicle that moves cell by cell is off by up to a cell in between).
+        """
         assert self.flight is not None
         a, b = self.flight
-        g = self.msgs("GLOBAL_POSITION_INT", a)
-        loc = self.msgs("LOCAL_POSITION_NED", a)
-        loc = [(t, m) for t, m in loc if t <= b]
-        g = [(t, m) for t, m in g if t <= b]
-        if len(g) < 2 or len(loc) < 2:
+        g = [m for t, m in self.msgs("GLOBAL_POSITION_INT", a) if t <= b]
+        loc = [m for t, m in self.msgs("LOCAL_POSITION_NED", a) if t <= b]
+        pairs = []
+        for lm in loc:
+            gm = min(g, key=lambda m: abs(m.time_boot_ms - lm.time_boot_ms), default=None)
+            if gm is not None and abs(gm.time_boot_ms - lm.time_boot_ms) <= 150:
+                pairs.append((lm, gm))
+        spec = f"{MSG}#GLOBAL_POSITION_INT; {MSG}#LOCAL_POSITION_NED"
+        if len(pairs) < 3:
             self.add("telemetry.global_local_consistent", False,
-                     f"too few positions during the flight ({len(g)} GLOBAL_POSITION_INT, {len(loc)} LOCAL_POSITION_NED)",
-                     f"{MSG}#GLOBAL_POSITION_INT")
-            return
-        # Displacement north/east, global (flat earth) against local, first to last sample.
-        g0, g1 = g[0][1], g[-1][1]
-        l0, l1 = loc[0][1], loc[-1][1]
-        dn_g = (g1.lat - g0.lat) / 1e7 * EARTH_M_PER_DEG
-        de_g = (g1.lon - g0.lon) / 1e7 * EARTH_M_PER_DEG * math.cos(math.radians(g0.lat / 1e7))
-        dn_l, de_l = l1.x - l0.x, l1.y - l0.y
-        # The farthest point of the out-and-back flight, in both frames.
-        far_g = max(abs((m.lat - g0.lat) / 1e7 * EARTH_M_PER_DEG) for _, m in g)
-        far_l = max(abs(m.x - l0.x) for _, m in loc)
-        err = math.hypot(dn_g - dn_l, de_g - de_l)
-        alt_err = max(abs(m.relative_alt / 1000.0 - (-l.z)) for (_, m), (_, l) in zip(g, loc))
-        ok = err <= 1.5 and abs(far_g - far_l) <= max(1.5, 0.2 * far_l) and alt_err <= 1.5
-        self.add("telemetry.global_local_consistent", ok,
-                 f"net displacement global ({dn_g:.1f} N, {de_g:.1f} E) m vs local ({dn_l:.1f}, {de_l:.1f}) m; farthest "
-                 f"north {far_g:.1f} m global vs {far_l:.1f} m local; relative_alt vs -z within {alt_err:.2f} m",
-                 f"{MSG}#GLOBAL_POSITION_INT; {MSG}#LOCAL_POSITION_NED")
-        # Velocities against motion: the integral of the reported north velocity over the outbound leg
-        # against the distance travelled north.
-        path = sum(abs(b2.x - b1.x) for (_, b1), (_, b2) in zip(loc, loc[1:]))
-        integ = sum(abs(m1.vx) * (t2 - t1) for (t1, m1), (t2, _) in zip(loc, loc[1:]))
-        g_integ = sum(abs(m1.vx / 100.0) * (t2 - t1) for (t1, m1), (t2, _) in zip(g, g[1:]))
-        g_path = sum(abs(m2.lat - m1.lat) / 1e7 * EARTH_M_PER_DEG for (_, m1), (_, m2) in zip(g, g[1:]))
-        moved = path >= 1.0
-        tol = lambda d: max(1.5, 0.35 * d)  # noqa: E731
-        ok = (abs(integ - path) <= tol(path) and abs(g_integ - g_path) <= tol(g_path)) if moved else True
+                     f"too few positions to compare during the {b - a:.1f} s flight ({len(loc)} LOCAL_POSITION_NED, "
+                     f"{len(g)} GLOBAL_POSITION_INT, {len(pairs)} within 150 ms of each other)", spec)
+        else:
+            l0, g0 = pairs[0]
+            coslat = math.cos(math.radians(g0.lat / 1e7))
+            worst = worst_alt = 0.0
+            for lm, gm in pairs:
+                dn_g = (gm.lat - g0.lat) / 1e7 * EARTH_M_PER_DEG
+                de_g = (gm.lon - g0.lon) / 1e7 * EARTH_M_PER_DEG * coslat
+                slack = math.hypot(lm.vx, lm.vy) * abs(gm.time_boot_ms - lm.time_boot_ms) / 1000.0
+                worst = max(worst, math.hypot(dn_g - (lm.x - l0.x), de_g - (lm.y - l0.y)) - slack)
+                worst_alt = max(worst_alt, abs(gm.relative_alt / 1000.0 + lm.z)
+                                - abs(lm.vz) * abs(gm.time_boot_ms - lm.time_boot_ms) / 1000.0)
+            far = max(abs(lm.x - l0.x) for lm, _ in pairs)
+            self.add("telemetry.global_local_consistent", worst <= 1.5 and worst_alt <= 1.5,
+                     f"{len(pairs)} position pairs over {far:.1f} m of flight: horizontal disagreement up to "
+                     f"{max(worst, 0):.2f} m, relative_alt vs -z up to {max(worst_alt, 0):.2f} m (1.5 m allowed)", spec)
+        # Velocities: displacement between consecutive samples against the trapezoid of the velocity.
+        def fit(samples, pos, vel) -> tuple[float, float]:
+            """(path length, the largest gap between the position and the integrated velocity since the start)."""
+            path = err = 0.0
+            gap = [0.0, 0.0]
+            for m1, m2 in zip(samples, samples[1:]):
+                dt = (m2.time_boot_ms - m1.time_boot_ms) / 1000.0
+                if dt <= 0:
+                    continue
+                d = [p2 - p1 for p1, p2 in zip(pos(m1), pos(m2))]
+                v = [(u1 + u2) / 2 * dt for u1, u2 in zip(vel(m1), vel(m2))]
+                path += math.hypot(*d)
+                gap = [g0 + x - y for g0, x, y in zip(gap, d, v)]
+                err = max(err, math.hypot(*gap))
+            return path, err
+
+        lp, le = fit(loc, lambda m: (m.x, m.y), lambda m: (m.vx, m.vy))
+        gp, ge = fit(g, lambda m: (m.lat / 1e7 * EARTH_M_PER_DEG,
+                                   m.lon / 1e7 * EARTH_M_PER_DEG * math.cos(math.radians(m.lat / 1e7))),
+                     lambda m: (m.vx / 100.0, m.vy / 100.0))
+        moved = max(lp, gp) >= 1.0
+        ok = moved and le <= max(1.5, 0.25 * lp) and ge <= max(1.5, 0.25 * gp)
         self.add("telemetry.velocity_matches_motion", ok,
-                 (f"north path {path:.1f} m (LOCAL_POSITION_NED) vs integrated |vx| {integ:.1f} m; "
-                  f"{g_path:.1f} m (GLOBAL_POSITION_INT) vs integrated |vx| {g_integ:.1f} m") if moved else
-                 f"the vehicle moved only {path:.1f} m: velocities not compared",
-                 f"{MSG}#LOCAL_POSITION_NED (vx, vy, vz); {MSG}#GLOBAL_POSITION_INT")
+                 (f"LOCAL_POSITION_NED: {lp:.1f} m travelled, velocity integral off by {le:.1f} m; "
+                  f"GLOBAL_POSITION_INT: {gp:.1f} m, off by {ge:.1f} m (the position minus the integrated velocity, at worst; allowed: 1.5 m or a quarter of the path)") if moved else
+                 f"the vehicle moved only {max(lp, gp):.1f} m during the flight: velocities cannot be checked",
+                 f"{MSG}#LOCAL_POSITION_NED (vx, vy); {MSG}#GLOBAL_POSITION_INT (vx, vy)")
 
     # -- parameters -----------------------------------------------------------------
 
