@@ -123,11 +123,13 @@ def check_output_paths(*paths: str | os.PathLike | None) -> None:
         path = Path(p)
         if path.is_dir():
             raise UserError(f"{path}: is a directory, not a file to write")
-        if not path.parent.is_dir():
-            raise UserError(f"{path}: folder {path.parent} does not exist")
+        parent = next((q for q in [path.parent, *path.parent.parents] if q.exists()), None)
+        if parent is not None and not parent.is_dir():
+            raise UserError(f"{path}: {parent} is a file, not a folder")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
