@@ -64,9 +64,13 @@ def test_the_minimal_seeker_passes_with_signing(tmp_path):
 
 
 def test_flysend_supporter_passes_and_an_overspending_one_fails(tmp_path):
+    key = tmp_path / "key.hex"
+    key.write_text(os.urandom(32).hex())
     rc, report, _, table = conformance(tmp_path, "--role", "supporter", "--budget-cells", "3",
-                                       "--cmd", SERVICE % ("supporter", "{budget_cells}"))
+                                       "--signing-key-file", str(key), "--cmd",
+                                       SERVICE % ("supporter", "{budget_cells}") + " --signing-key-file {key_file}")
     assert rc == 0 and not failed(report), table
+    assert "agent.forgeries_ignored" in {c["name"] for c in report["checks"]}
     # The same supporter told B = 20 cells while the run's B is 3: it overspends, and is caught.
     rc, report, junit, table = conformance(tmp_path, "--role", "supporter", "--budget-cells", "3",
                                            "--cmd", SERVICE % ("supporter", "20"))

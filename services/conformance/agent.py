@@ -199,6 +199,8 @@ class _Run:
     finished_at: int = -1
     reports: dict[int, dict] = field(default_factory=dict)
     forged_at: int | None = None
+    forged: set[bytes] = field(default_factory=set)
+    """The checker's own forged frames (not the agent's)."""
     errors: list[str] = field(default_factory=list)
     radio: dict = field(default_factory=dict)
     outage: tuple[int, int] = (4, 5)
@@ -405,12 +407,14 @@ def _forge(run: _Run, bus: ZenohBus, step: int) -> None:
     spec = run.spec
     unsigned = Codec(flysend, CLOCK_SYSID, COMPANION_COMPID, cell_codec=spec.cell_codec())
     for f in unsigned.encode(StepTick(step, RunState.FINISHED)):
+        run.forged.add(f)
         bus.publish(keys.tick_key(spec.run_id), f)
     wrong = Codec(flysend, agent_sysid(SUPPORTER_AGENT), COMPANION_COMPID, cell_codec=spec.cell_codec(),
                   signing=_signing(bytes(reversed(run.key))))
     for sid in spec.seeker_ids if run.agent == SUPPORTER_AGENT else [run.agent]:
         msg = MapCells(sid, step, spec.b0, ((0, 0, 0),), FORGED_SEQ)
         for f in wrong.encode(msg):
+            run.forged.add(f)
             bus.publish(keys.cells_key(spec.run_id, sid), f)
     run.forged_at = step
 
@@ -440,7 +444,7 @@ def _decode(run: _Run) -> tuple[list[tuple[_Seen, Any]], dict[str, int], list[st
     sysid = agent_sysid(run.agent)
     for s in run.seen:
         kind = own.get(s.key)
-        if kind is None:
+        if kind is None or s.frame in run.forged:
             continue
         if len(s.frame) >= 10 and s.frame[0] == 0xFD and (s.frame[5], s.frame[6]) != (sysid, COMPANION_COMPID):
             problems.append(f"{s.key}: frame from sysid {s.frame[5]} compid {s.frame[6]}, expected {sysid}/"
@@ -472,7 +476,7 @@ def _covers(ack: CellsAck, seq: int) -> bool:
 def _analyse(run: _Run) -> None:
     spec = run.spec
     values, rejected, problems = _decode(run)
-    n_frames = sum(1 for s in run.seen if s.key in _own_keys(run))
+    n_frames = sum(1 for s in run.seen if s.key in _own_keys(run) and s.frame not in run.forged)
     sec_fmt = "4 (messages) and 8 (signing)" if run.key else "4 (messages)"
     run.add("agent.message_format", n_frames > 0 and not rejected and not problems,
             f"{n_frames} frames on the agent's keys; rejected: {rejected or 'none'}"
@@ -483,6 +487,8 @@ def _analyse(run: _Run) -> None:
         _supporter_checks(run, values)
     else:
         _seeker_checks(run, values, dones)
+    if run.key is not None:
+        _forgeries(run, values)
     rep = run.reports.get(run.agent)
     run.add("agent.final_report", rep is not None,
             f"report/{run.agent}: a JSON object with agent {run.agent}" + (" in an HMAC envelope" if run.key else "")
@@ -571,14 +577,19 @@ def _seeker_checks(run: _Run, values: list[tuple[_Seen, Any]], dones: list[tuple
     run.add("agent.silent_peer", survived and bool(out_steps),
             f"no map cells reached the seeker in steps {run.outage[0]}..{run.outage[1]}; "
             + ("it finished each of those steps" if survived else "it did not finish them"), "9 (a silent supporter)")
-    if run.key is not None:
-        forged_acked = any(_covers(a, FORGED_SEQ) for _, a in acks)
-        after = [k for k in run.ticks if run.forged_at is not None and k > run.forged_at]
-        kept_on = all(run.dones.get(k, {}).get(sid) in _END for k in after)
-        run.add("agent.forgeries_ignored", not forged_acked and kept_on and bool(after),
-                f"at step {run.forged_at}: an unsigned FINISHED tick and a MAP_CELLS signed with another key; "
-                + ("the seeker went on and acknowledged neither" if not forged_acked and kept_on else
-                   ("it acknowledged the forged seq" if forged_acked else "it stopped")), "8 (signing)")
+
+
+def _forgeries(run: _Run, values: list[tuple[_Seen, Any]]) -> None:
+    """The agent went on after the forged FINISHED tick, and (a seeker) never acknowledged the forged cells."""
+    acks = [a for _, a in values if isinstance(a, CellsAck)]
+    forged_acked = any(_covers(a, FORGED_SEQ) for a in acks)
+    after = [k for k in run.ticks if run.forged_at is not None and k > run.forged_at]
+    kept_on = all(run.dones.get(k, {}).get(run.agent) in _END for k in after)
+    run.add("agent.forgeries_ignored", not forged_acked and kept_on and bool(after),
+            f"at step {run.forged_at}: an unsigned FINISHED tick and a MAP_CELLS signed with another key; "
+            + ("the agent went on" + (" and acknowledged neither" if run.agent != SUPPORTER_AGENT else "")
+               if not forged_acked and kept_on else
+               ("it acknowledged the forged seq" if forged_acked else "it stopped")), "8 (signing)")
 
 
 def _supporter_checks(run: _Run, values: list[tuple[_Seen, Any]]) -> None:
