@@ -223,3 +223,52 @@ def test_bytewise_and_c_cast_encodings_are_told_apart(data):
     assert not CV.looks_float_cast(f)
     assert CV.looks_float_cast(float(v)) == (v != 0)
     assert not math.isnan(float(v))
+
+
+def test_a_vehicle_on_tcp(tmp_path):
+    """The tcp:HOST:PORT form: a TCP server in front of the SITL's UDP port (as PX4's and ArduPilot's SITLs offer TCP)."""
+    import socket
+    import threading
+
+    proc, port = start_vehicle("ugv")
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    done = threading.Event()
+
+    def bridge() -> None:
+        conn, _ = srv.accept()
+        conn.settimeout(0.02)
+        udp.settimeout(0.02)
+        while not done.is_set():
+            try:
+                data = conn.recv(65536)
+                if not data:
+                    return
+                udp.sendto(data, ("127.0.0.1", port))
+            except socket.timeout:
+                pass
+            try:
+                conn.sendall(udp.recv(65536))
+            except socket.timeout:
+                pass
+        conn.close()
+
+    t = threading.Thread(target=bridge, daemon=True)
+    t.start()
+    try:
+        j = tmp_path / "c.json"
+        res = subprocess.run([sys.executable, "-m", "services.commands.cli", "conformance", "vehicle",
+                              f"tcp:127.0.0.1:{srv.getsockname()[1]}", "--only", "heartbeat,param", "--json", str(j)],
+                             capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=110)
+        report = json.loads(j.read_text())
+        assert res.returncode == 0 and report["passed"], res.stdout + res.stderr
+        assert {"heartbeat.rate", "param.list", "param.encoding"} <= {c["name"] for c in report["checks"]}
+    finally:
+        done.set()
+        t.join(5)
+        srv.close()
+        udp.close()
+        stop(proc)
