@@ -3,7 +3,7 @@
 The SITLs run as real processes on loopback UDP (``--link udpin:127.0.0.1:0``: the port they print), the
 checker as the real command line; the broken vehicles are the SITL with one patch each
 (tests/conformance_fixtures/broken_vehicle.py). A run that passes must pass by the MAVLink guide, not
-by today's SITL: :data:`KNOWN_SITL_GAPS` lists the checks the SITL fails today and why.
+by today's SITL: :data:`KNOWN_SITL_GAPS` lists the checks the SITL fails, and why (none now).
 """
 from __future__ import annotations
 
@@ -34,11 +34,9 @@ CONFIG = ROOT / "configs" / "terrain32.yaml"
 FIXTURE = ROOT / "tests" / "conformance_fixtures" / "broken_vehicle.py"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
-KNOWN_SITL_GAPS = {
-    # The SITL reports zero velocities while it moves one cell per step (the hil-gcs branch adds them;
-    # once merged this set is empty and the SITL passes every check).
-    "telemetry.velocity_matches_motion",
-}
+KNOWN_SITL_GAPS: set[str] = set()
+"""Checks the SITL fails today, each with its reason. Empty since the PX4-faithful SITL (hil-gcs) was
+merged: it reports true velocities (before, zero velocities failed telemetry.velocity_matches_motion)."""
 
 
 def start_vehicle(kind: str = "uav", *extra: str, breaks: str | None = None) -> tuple[subprocess.Popen, int]:
@@ -95,7 +93,7 @@ def test_sitl_uav_conforms(tmp_path):
     finally:
         stop(proc)
     check_outputs(rc, report, junit, table)
-    assert failed(report) <= KNOWN_SITL_GAPS, table
+    assert failed(report) == KNOWN_SITL_GAPS, table
     names = {c["name"] for c in report["checks"]}
     for group in ("heartbeat", "command", "mission", "param", "telemetry"):
         assert any(n.startswith(group + ".") for n in names), group
@@ -112,7 +110,7 @@ def test_sitl_ugv_conforms_with_signing(tmp_path):
     finally:
         stop(proc)
     check_outputs(rc, report, junit, table)
-    assert failed(report) <= KNOWN_SITL_GAPS, table
+    assert failed(report) == KNOWN_SITL_GAPS, table
     signing = {c["name"]: c["passed"] for c in report["checks"] if c["name"].startswith("signing.")}
     assert signing == {"signing.vehicle_signs": True, "signing.signed_accepted": True,
                        "signing.unsigned_refused": True, "signing.wrong_key_refused": True,
