@@ -35,6 +35,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+# At import time, not inside a strategy: importing a module that defines @given tests while drawing
+# trips hypothesis's nested-@given health check (6.1xx).
+from test_codec_fuzz import mutate as codec_mutate
 
 from protocol import keys
 from protocol.bus import MemoryBus
@@ -127,8 +130,6 @@ def pack(msg, src, key: bytes | None = None, ts_s: float = NOW) -> bytes:
 
 def mutate(draw, frame: bytes) -> bytes:
     """tests/test_codec_fuzz.py's mutations, at least one of them."""
-    from test_codec_fuzz import mutate as codec_mutate
-
     return codec_mutate(draw, frame, at_least=1)
 
 
