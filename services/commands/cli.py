@@ -55,6 +55,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                     "check a MAVLink vehicle or a third-party agent against the protocols"),
     "log": ("protocol.logcli", "inspect, recover and export wire logs (MCAP)"),
 }
+HIDDEN_COMMANDS = {"plan": "services.commands.cmd_launch"}
+"""Sub-commands that --help does not list (debugging), by module."""
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -87,7 +89,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         modules = COMMAND_MODULES
     else:
         word = _command_word(argv)
-        modules = [COMMANDS[word][0]] if word in COMMANDS else []
+        modules = ([COMMANDS[word][0]] if word in COMMANDS else
+                   [HIDDEN_COMMANDS[word]] if word in HIDDEN_COMMANDS else [])
     loaded: set[str] = set()
     for name in modules:
         try:
