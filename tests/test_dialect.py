@@ -91,6 +91,8 @@ def test_ardupilotmega_graph_reaches_the_known_dialect_ranges():
 def test_no_collision_with_any_shipped_xml():
     ours = set(flysend_ids())
     for path in sorted(standard_xml_dir().glob("*.xml")):
+        if path.name == "flysend.xml":  # our own, where `flysend dialect --install` copies it
+            continue
         assert not ours & set(message_ids(path)), path.name
 
 
