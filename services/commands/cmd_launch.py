@@ -40,6 +40,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
         host, port = parse_address(args.foxglove)  # a bad address fails here, before anything starts
         clock_extra += ["--foxglove", f"{host}:{port}"]
     out = Path(args.out)
+    from services.commands.cmd_run import check_out
+
+    check_out(out, getattr(args, "force", False))  # never mix two runs in one folder
+    if out.exists() and getattr(args, "force", False):
+        import shutil
+
+        shutil.rmtree(out)
     state = out / "state"
     checkpoint.clear(state)  # a restart must never load another run's state
     # Every child checkpoints into OUT/state; a restarted one also gets RESUME_ENV (docs/hil.md, "Crashes").
@@ -50,7 +57,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     try:
         with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
                         max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"},
-                        stdout=progress) as sup:
+                        parallel=True, environ=run_environ(args), stdout=progress) as sup:
             rc = sup.wait()
     finally:
         progress.end()
@@ -67,6 +74,30 @@ def cmd_launch(args: argparse.Namespace) -> int:
             print("restarts: " + ", ".join(f"{r['process']} (step {r['step']})" for r in data["restarts"]))
         return 0 if data.get("all_reached", False) else 1
     return rc
+
+
+def run_environ(args: argparse.Namespace, environ=None) -> dict[str, str]:
+    """The launcher's environment for its children: with a signing key, always.
+
+    ``$FLYSEND_SIGNING_KEY`` when set; else a fresh random 32-byte key for this run only
+    (``secrets.token_bytes``), so a run admits only its own processes (docs/security.md). The
+    key travels only in the children's environment: never on a command line, in a log or a
+    file. ``--insecure-no-signing`` removes it (debugging: anyone on the machine can then
+    inject frames into the run)."""
+    import os
+    import secrets
+    import sys
+
+    from protocol.signing import ENV_VAR, KEY_BYTES
+
+    env = dict(os.environ if environ is None else environ)
+    if getattr(args, "insecure_no_signing", False):
+        env.pop(ENV_VAR, None)
+        print("flysend launch: WARNING: --insecure-no-signing: frames are not signed; any process on this "
+              "machine can join the run's bus and inject frames", file=sys.stderr, flush=True)
+    elif ENV_VAR not in env:
+        env[ENV_VAR] = secrets.token_bytes(KEY_BYTES).hex()
+    return env
 
 
 PROGRESS_RE = re.compile(r"^\[clock\] clock: progress step=(\d+) max=(\d+) done=(\d+)/(\d+) cells=(\d+) bits=(\d+)$")
@@ -136,6 +167,10 @@ def register(sub) -> None:
                    help="abort the run after S seconds of wall time (default: no limit)")
     p.add_argument("--grace-s", type=float, default=5.0, metavar="S",
                    help="seconds between SIGTERM and SIGKILL when stopping (default: %(default)s)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out (its old contents are removed first)")
+    p.add_argument("--insecure-no-signing", action="store_true",
+                   help="debugging only: do not sign (by default every frame is signed with $FLYSEND_SIGNING_KEY "
+                        "or a fresh per-run key, and frames from outside the run are dropped)")
     from services.commands.scenario_args import add_foxglove_arg
 
     add_foxglove_arg(p)
