@@ -133,11 +133,15 @@ def test_bad_flag_value(capsys, tmp_path):
     assert "--unknown" in capsys.readouterr().err
 
 
-def test_launch_passes_the_choice_to_every_process(tmp_path, capsys):
-    assert main(["plan", "--config", str(CONFIG), "--framework", "milp1", "--unknown", "free", "--crop-known",
-                 "--out", str(tmp_path)]) == 0
-    lines = [ln for ln in capsys.readouterr().out.splitlines() if "flysend" in ln]
-    assert lines and all("--unknown free" in ln and "--crop-known" in ln for ln in lines)
+def test_launch_passes_the_choice_to_every_process(tmp_path):
+    from services.commands.cli import build_parser
+    from services.processes.launch_plan import plan
+
+    args = build_parser().parse_args(["launch", "--config", str(CONFIG), "--framework", "milp1", "--unknown", "free",
+                                      "--crop-known", "--out", str(tmp_path)])
+    specs = plan(args)
+    assert specs and all("--crop-known" in s.argv and s.argv[s.argv.index("--unknown") + 1] == "free"
+                         for s in specs)
 
 
 @settings(max_examples=60, deadline=None)
