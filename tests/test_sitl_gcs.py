@@ -58,7 +58,8 @@ def start_sitl(*extra: str) -> tuple[subprocess.Popen, int]:
 
 @pytest.fixture
 def sitl():
-    proc, port = start_sitl("--speedup", "20")
+    # --gcs-dialect: every free-running step's position report too (the path check below wants every cell).
+    proc, port = start_sitl("--speedup", "20", "--gcs-dialect")
     yield port
     proc.terminate()
     out, err = proc.communicate(timeout=10)
@@ -144,7 +145,7 @@ def test_scripted_gcs_connects_uploads_downloads_and_sees_every_item_reached(sit
         assert gcs.command(512, 49) == 0
         origin = gcs.wait(lambda m: m.get_type() == "GPS_GLOBAL_ORIGIN", what="GPS_GLOBAL_ORIGIN")
         assert (origin.latitude, origin.longitude) == (round(frame.home_lat_deg * 1e7), round(frame.home_lon_deg * 1e7))
-        assert gcs.command(511, 33, 10_000) == 0  # GLOBAL_POSITION_INT at 100 Hz: every cell at 20 steps/s
+        assert gcs.command(511, 33, 100_000) == 0  # GLOBAL_POSITION_INT at 10 Hz
         assert gcs.command(519) == 3       # REQUEST_PROTOCOL_VERSION: unsupported, but answered
         assert gcs.command(31010, 1, 2) == 3  # a user command nobody implements
         gcs.send(gcs.mav.param_request_list_encode(1, 1))

@@ -227,18 +227,25 @@ def test_pymavlink_sees_a_px4_quadrotor_and_flies_it_through_its_modes(sitls, sc
     m.mav.command_int_send(1, 1, mavcommon.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavcommon.MAV_CMD_DO_REPOSITION, 0, 0,
                            -1, mavcommon.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, math.nan, lat, lon, 12.0)
     assert ack(m, mavcommon.MAV_CMD_DO_REPOSITION) == ACCEPTED
-    # True velocities: one diagonal cell per step, 20 steps a second.
+    # True velocities: one diagonal cell per step, 20 steps a second; heading from the motion.
     v = frame.resolution_m * 20
-    moving = recv(m, lambda x: x.get_type() == "GLOBAL_POSITION_INT" and (x.vx or x.vy), "a moving GLOBAL_POSITION_INT")
-    assert (moving.vx, moving.vy) == (round(v * 100), round(v * 100)) and moving.hdg == 4500  # north-east
-    lp = recv(m, lambda x: x.get_type() == "LOCAL_POSITION_NED" and (x.vx or x.vy), "a moving LOCAL_POSITION_NED")
+    kinds = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD")
+    moving: dict = {}
+    while True:
+        x = recv(m, lambda x: x.get_type() in kinds, "telemetry")
+        t = x.get_type()
+        if (t == "ATTITUDE" and "GLOBAL_POSITION_INT" in moving) or \
+                (t != "ATTITUDE" and (x.groundspeed > 0 if t == "VFR_HUD" else (x.vx or x.vy))):
+            moving.setdefault(t, x)
+        if t == "GLOBAL_POSITION_INT" and frame.global_int_to_cell(x.lat, x.lon) == goal \
+                and x.relative_alt == 12000 and (x.vx, x.vy, x.vz) == (0, 0, 0):
+            at = x  # arrived, and stopped
+            break
+    gp, lp, att, hud = (moving[t] for t in kinds)
+    assert (gp.vx, gp.vy) == (round(v * 100), round(v * 100)) and gp.hdg == 4500  # north-east
     assert (lp.vx, lp.vy) == (pytest.approx(v), pytest.approx(v))
-    att = recv(m, lambda x: x.get_type() == "ATTITUDE", "ATTITUDE")
-    assert att.yaw == pytest.approx(math.pi / 4)  # heading from the motion
-    hud = recv(m, lambda x: x.get_type() == "VFR_HUD" and x.groundspeed > 0, "VFR_HUD moving")
+    assert att.yaw == pytest.approx(math.pi / 4)
     assert hud.groundspeed == pytest.approx(v * math.sqrt(2), rel=1e-3) and hud.heading == 45
-    at = recv(m, lambda x: x.get_type() == "GLOBAL_POSITION_INT" and frame.global_int_to_cell(x.lat, x.lon) == goal
-              and x.relative_alt == 12000 and (x.vx, x.vy, x.vz) == (0, 0, 0), "arrival at the reposition target")
     assert at.hdg == 4500 and m.flightmode == "LOITER"
 
     # Return, as SET_MODE (pymavlink's set_mode_send with PX4's custom_mode): acknowledged like DO_SET_MODE.
@@ -305,13 +312,15 @@ def test_pymavlink_drives_a_px4_rover_through_hold_reposition_and_return(sitls, 
     m.mav.command_int_send(2, 1, mavcommon.MAV_FRAME_GLOBAL_INT, mavcommon.MAV_CMD_DO_REPOSITION, 0, 0,
                            -1, 1, 0, math.nan, lat, lon, math.nan)
     assert ack(m, mavcommon.MAV_CMD_DO_REPOSITION) == ACCEPTED
-    trail = [start]  # every cell: GLOBAL_POSITION_INT at 100 Hz, 20 steps a second
-    while trail[-1] != goal:
+    # It drives the shortest route around the obstacles (every cell seen is on it, in order).
+    route = [start] + ground_route(world, start, goal)
+    seen = [start]
+    while seen[-1] != goal:
         p = recv(m, lambda x: x.get_type() == "GLOBAL_POSITION_INT", "GLOBAL_POSITION_INT")
         c = frame.global_int_to_cell(p.lat, p.lon)
-        if c != trail[-1]:
-            assert abs(c[0] - trail[-1][0]) + abs(c[1] - trail[-1][1]) == 1 and world.traversable(c)
-            trail.append(c)
+        if c != seen[-1]:
+            assert c in route and route.index(c) > route.index(seen[-1]), (c, route)
+            seen.append(c)
     assert long(m, mavcommon.MAV_CMD_NAV_RETURN_TO_LAUNCH) == ACCEPTED
     mode_is(m, "RTL")
     recv(m, lambda x: x.get_type() == "GLOBAL_POSITION_INT" and frame.global_int_to_cell(x.lat, x.lon) == start,
