@@ -194,6 +194,19 @@ class BudgetGate(Bus):
                 "per_period": per_period,
             }
 
+    def state_after(self, batches) -> dict:
+        """The :meth:`state` the gate would have once ``batches`` (``[(key, frames)]``) were published.
+
+        Raises :class:`BudgetExceeded` (and publishes nothing) if one would be refused. A
+        supporter checkpoints this *before* sending (write-ahead), so a process killed between
+        sending and its end-of-step checkpoint restarts with those bits already spent: the radio
+        never carries a period's budget twice."""
+        dry = BudgetGate(_Discard(), self.budget_bits, self.b0, self.period_steps, self.header_fn)
+        dry.restore(self.state())
+        for key, frames in batches:
+            dry.publish_many(key, frames)
+        return dry.state()
+
     def subscribe(self, keyexpr: str) -> Subscription:
         return self.bus.subscribe(keyexpr)
 
@@ -202,3 +215,19 @@ class BudgetGate(Bus):
 
     def close(self) -> None:
         self.bus.close()
+
+
+class _Discard(Bus):
+    """A bus that drops every frame (the dry run of :meth:`BudgetGate.state_after`)."""
+
+    def publish(self, key: str, frame: bytes) -> None:
+        pass
+
+    def subscribe(self, keyexpr: str) -> Subscription:  # pragma: no cover - never used
+        raise NotImplementedError
+
+    def wait_for_subscribers(self, key: str, count: int = 1, timeout: float = 10.0) -> None:  # pragma: no cover
+        pass
+
+    def close(self) -> None:
+        pass

@@ -30,20 +30,31 @@ def _spec(args: argparse.Namespace):
     return RunSpec(sc, args.framework, budget, team, args.trial, run_id)
 
 
-def _bus(args: argparse.Namespace):
+def _bus(args: argparse.Namespace, name: str):
+    """This process's Zenoh session, named ``name`` (its subscriptions count as that agent's)."""
     from protocol.zenoh_bus import ZenohBus, ZenohOpenError
     from protocol.zenoh_config import endpoint_from_args
 
     try:
-        return ZenohBus(endpoint_from_args(args))
+        return ZenohBus(endpoint_from_args(args), name=name)
     except ZenohOpenError as exc:
         raise UserError(str(exc)) from None
 
 
 def _signing(args: argparse.Namespace):
-    from services.runtime.runs import signing_config
+    """Bus signing for a service process: timestamps follow its monotonic clock, shifted once to the
+    signing epoch, so a restarted process's frames are newer than its predecessor's (a counter from
+    1 would be refused as replays) and stay within the receivers' 60 s "not from the future" bound."""
+    import os
+    import time
 
-    return signing_config(getattr(args, "signing_key_file", None))
+    from protocol.mavlink_link import clock_signing, signing_offset
+    from protocol.signing import load_signing_key
+
+    key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
+    if key is None:
+        return None
+    return clock_signing(key, time.monotonic, signing_offset(time.time(), time.monotonic()))
 
 
 def _vehicle_tap(bus, run: str, agent: int):
@@ -101,20 +112,32 @@ def _install_signal_handlers() -> None:
 
 
 def cmd_clock(args: argparse.Namespace) -> int:
-    from services.processes.agents import ClockService, ServiceError
+    from services.processes.agents import CLOCK_NAME, ClockService, ServiceError
 
     _install_signal_handlers()
     spec = _spec(args)
-    with _bus(args) as bus:
+    with _bus(args, CLOCK_NAME) as bus:
         import time
 
+        start_unix_ns = time.time_ns()  # the run's wall-clock start, read here at the adapter
+        live = None
+        if args.foxglove is not None:
+            from services.runtime.live import FoxgloveLive, parse_address
+
+            live = FoxgloveLive(*parse_address(args.foxglove), start_unix_ns=start_unix_ns)
+            print(f"foxglove: live view at {live.url}", flush=True)
         clock = ClockService(spec, bus, Path(args.out), timeout_s=args.timeout_s, wire_log=not args.no_wire_log,
-                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep)
+                             signing=_signing(args), rate_hz=args.rate, now=time.monotonic, sleep=time.sleep,
+                             wall=time.perf_counter, live=live, start_unix_ns=start_unix_ns,
+                             progress=args.progress)
         print(f"clock ready: run {spec.run_id}, {len(spec.agents)} agent(s)", flush=True)
         try:
             res = clock.run()
         except ServiceError as exc:
             raise UserError(str(exc)) from None
+        finally:
+            if live is not None:
+                live.close()
     if "timing" in res.extra:
         t = res.extra["timing"]
         print(f"free-running at {t['rate_hz']} Hz: {t['ticks']} ticks, jitter mean {t['jitter_ms_mean']} ms, "
@@ -125,7 +148,7 @@ def cmd_clock(args: argparse.Namespace) -> int:
 
 def _run_agent(args: argparse.Namespace, agent: int) -> int:
     from protocol.vehicle_link import VehicleLinkError
-    from services.processes.agents import SeekerService, ServiceError, SupporterService
+    from services.processes.agents import SeekerService, ServiceError, SupporterService, process_name
 
     _install_signal_handlers()
     spec = _spec(args)
@@ -133,7 +156,7 @@ def _run_agent(args: argparse.Namespace, agent: int) -> int:
         raise UserError(f"--seeker: the team has {len(spec.team.seekers)} seekers, not {agent}")
     if agent == 0 and spec.policy == "none":
         raise UserError("the UI framework communicates nothing: it runs no supporter")
-    with _bus(args) as bus, _link(args, spec, agent, _vehicle_tap(bus, spec.run_id, agent)) as link:
+    with _bus(args, process_name(agent)) as bus, _link(args, spec, agent, _vehicle_tap(bus, spec.run_id, agent)) as link:
         try:
             link.connect(args.timeout_s)
         except VehicleLinkError as exc:
@@ -178,6 +201,10 @@ def register(sub) -> None:
     add_common(c)
     c.add_argument("--out", required=True, help="output directory")
     c.add_argument("--no-wire-log", action="store_true", help="do not write wire.mcap")
+    c.add_argument("--progress", action="store_true",
+                   help="print 'clock: progress step=K max=N done=D/R cells=C bits=B' after every step")
+    c.add_argument("--foxglove", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the wire log's channels live over Foxglove's WebSocket protocol (default 127.0.0.1:8765)")
     c.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                    help="free-running: tick at HZ on the wall clock (hardware in the loop) and report step "
                         "jitter; default: lockstep")
