@@ -104,7 +104,13 @@ def sitls():
 
 
 def connect(port: int, sysid: int = 1):
-    """pymavlink's mavutil, as a GCS script uses it (``udpout:`` to the SITL's ``udpin:`` GCS link)."""
+    """pymavlink's mavutil, as a GCS script uses it (``udpout:`` to the SITL's ``udpin:`` GCS link).
+
+    MAVLink 2 from the first frame: the SITL drops MAVLink 1 (and answers a udpin peer only after an
+    accepted frame), so the script sets MAVLINK20=1 as pymavlink's documentation says
+    (https://mavlink.io/en/mavgen_python/) — what mavutil itself does on hearing a MAVLink 2 frame."""
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect(mavutil.current_dialect)
     m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
     m.mav.heartbeat_send(mavcommon.MAV_TYPE_GCS, mavcommon.MAV_AUTOPILOT_INVALID, 0, 0, 0)
     hb = m.wait_heartbeat(timeout=10)
