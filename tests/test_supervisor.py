@@ -169,7 +169,7 @@ def test_parallel_start_starts_everyone_then_waits_for_each_readiness(child, tmp
     assert rc == 1 and err.startswith("flysend launch: clock: not ready after 0.5 s"), err
     assert "uav" not in sup.exit_codes  # never started
     # in parallel too, each process must become ready within ready_timeout_s of its start
-    rc, _, err, sup = supervise([child("clock"), child("uav", "--no-ready")], tmp_path / "late",
+    rc, _, err, sup = supervise([child("clock", ready=None), child("uav", "--no-ready")], tmp_path / "late",
                                 parallel=True, ready_timeout_s=0.3)
     assert rc == 1 and err.startswith("flysend launch: uav: not ready after 0.3 s") and err.count("\n") == 1, err
 

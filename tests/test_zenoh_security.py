@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from protocol import certs, keys
 from protocol.errors import ConfigError
-from protocol.zenoh_config import ZenohEndpoint, add_zenoh_args, endpoint_from_args, free_tcp_port
+from protocol.zenoh_config import DEFAULT_CONNECT_TIMEOUT_S, ZenohEndpoint, add_zenoh_args, endpoint_from_args, free_tcp_port
 from protocol.zenoh_security import acl_rules, agent_grants, allowed, load_acl, render_router_config, router_config
 
 SEEKERS = 2
@@ -194,7 +194,8 @@ def test_tls_flags_round_trip(tls_dir, tmp_path):
     add_zenoh_args(p)
     ns = p.parse_args(["--zenoh-mode", "client", "--zenoh-tls-dir", str(tls_dir)])
     e = endpoint_from_args(ns, tls_name="seeker1")
-    assert e == ZenohEndpoint(mode="client", connect=("tls/127.0.0.1:7447",), tls_dir=str(tls_dir), tls_name="seeker1")
+    assert e == ZenohEndpoint(mode="client", connect=("tls/127.0.0.1:7447",), tls_dir=str(tls_dir), tls_name="seeker1",
+                              connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
     assert "mtls as seeker1" in e.describe()
     items = e.config_items()
     assert items["transport/link/protocols"] == ["tls"]
@@ -208,7 +209,7 @@ def test_tls_flags_round_trip(tls_dir, tmp_path):
     r = endpoint_from_args(ns)
     assert (r.listen, r.tls_name, r.acl_file) == (("tls/127.0.0.1:7447",), "router", acl)
     assert r.config_items()["access_control"] == acl_rules("r", SEEKERS)
-    assert endpoint_from_args(p.parse_args([])) == ZenohEndpoint()
+    assert endpoint_from_args(p.parse_args([])) == ZenohEndpoint(connect_timeout_s=DEFAULT_CONNECT_TIMEOUT_S)
 
 
 @pytest.mark.parametrize("kw, match", [
