@@ -92,6 +92,10 @@ _PNM_INT = re.compile(rb"\d+")
 _PNM_MAGIC = {b"P2": (1, False), b"P3": (3, False), b"P5": (1, True), b"P6": (3, True)}
 
 
+MAX_IMAGE_PIXELS = 100_000_000
+"""Pixels a map image may have (10000 x 10000): a decompression bomb is refused before it is decoded."""
+
+
 class _ImageError(Exception):
     """A problem with the image bytes; wrapped with the YAML and field names."""
 
@@ -117,6 +121,8 @@ def _read_pnm(data: bytes) -> tuple[np.ndarray, int]:
     width, height, maxval = header
     if width <= 0 or height <= 0:
         raise _ImageError(f"bad PGM header: size {width}x{height}")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise _ImageError(f"{width}x{height} pixels is more than the {MAX_IMAGE_PIXELS} allowed")
     if not 0 < maxval < 65536:
         raise _ImageError(f"bad PGM header: maxval {maxval} not in 1..65535")
     count = width * height * channels
@@ -145,12 +151,12 @@ def _read_pnm(data: bytes) -> tuple[np.ndarray, int]:
 
 def _read_image(path: Path, yaml_path: Path) -> tuple[np.ndarray, np.ndarray | None, int]:
     """Returns (colour (H, W, C) ints, alpha (H, W) ints or None, maxval)."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise _err(yaml_path, "image", f"image file {path} does not exist") from None
-    except OSError as exc:
-        raise _err(yaml_path, "image", f"cannot read {path}: {exc.strerror or exc}") from None
+    from protocol.safeio import MAX_IMAGE_BYTES, InputFileError, read_regular_file
+
+    try:  # a regular file of at most MAX_IMAGE_BYTES: never /dev/zero, a FIFO or a directory
+        data = read_regular_file(path, MAX_IMAGE_BYTES)
+    except InputFileError as exc:
+        raise _err(yaml_path, "image", f"image file {path} {exc}") from None
     try:
         return _decode_image(data)
     except _ImageError as exc:
@@ -165,8 +171,15 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, np.ndarray | None, int]:
         from PIL import Image, UnidentifiedImageError
     except ImportError:  # pragma: no cover - Pillow ships with matplotlib
         raise _ImageError("only PGM/PPM can be read without Pillow") from None
+    import warnings
+
     try:
-        with Image.open(io.BytesIO(data)) as img:
+        with warnings.catch_warnings():  # our own cap below decides, with a one-line error
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(data))
+        with img:
+            if img.width * img.height > MAX_IMAGE_PIXELS:
+                raise _ImageError(f"{img.width}x{img.height} pixels is more than the {MAX_IMAGE_PIXELS} allowed")
             img.load()
             mode = img.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
@@ -180,7 +193,11 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, np.ndarray | None, int]:
             elif mode not in ("L", "LA", "RGB", "RGBA"):
                 img = img.convert("RGBA" if "A" in mode else "RGB")
             arr = np.asarray(img, dtype=np.int64)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except UnidentifiedImageError:
+        raise _ImageError("unreadable or corrupt image (not a PGM, PPM, PNG or other format Pillow reads)") from None
+    except Image.DecompressionBombError as exc:
+        raise _ImageError(f"too many pixels ({exc})") from None
+    except (OSError, ValueError, SyntaxError) as exc:
         raise _ImageError(f"unreadable or corrupt image ({exc})") from None
     if arr.ndim == 2:
         arr = arr[:, :, None]
@@ -240,14 +257,16 @@ def pixels_to_occupancy(
 def load_map(yaml_path: str | os.PathLike) -> GridMap:
     """Read a ROS map_server YAML and its image into a :class:`GridMap`."""
     path = Path(yaml_path)
+    from protocol.safeio import InputFileError, read_text_file, safe_load_yaml
+
+    try:  # a regular file of at most 1 MiB of UTF-8
+        text = read_text_file(path)
+    except InputFileError as exc:
+        if str(exc) == "does not exist":
+            raise _err(path, None, "map YAML file does not exist") from None
+        raise _err(path, None, f"cannot read map YAML: it {exc}") from None
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise _err(path, None, "map YAML file does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise _err(path, None, f"cannot read map YAML: {exc}") from None
-    try:
-        doc = yaml.safe_load(text)
+        doc = safe_load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
@@ -414,3 +433,69 @@ def save_map(
     )
     yaml_path.write_text(text, encoding="utf-8")
     return image_path
+
+
+# --- unknown cells ----------------------------------------------------------
+# A world map must say, for every cell, what is there; a SLAM map (map_saver's grey 205)
+# leaves everything the robot never saw unknown. These two steps, applied after load_map,
+# turn such a map into a world (docs/decisions.md, "Unknown cells of a world map").
+
+UNKNOWN_POLICIES = ("occupied", "free", "error")
+DEFAULT_UNKNOWN_POLICY = "occupied"
+"""What a SLAM user expects: space the robot never saw is not space it may drive through."""
+
+UNKNOWN_FIX = ("choose what they are with --unknown occupied|free (config key 'unknown:'), "
+               "or cut the map to its known area with --crop-known (config key 'crop_known: true')")
+
+
+def check_unknown_policy(policy: object, where: str = "--unknown") -> str:
+    """``policy`` if it is one of :data:`UNKNOWN_POLICIES`, else a MapFileError naming the choices."""
+    if policy not in UNKNOWN_POLICIES:
+        raise MapFileError(f"{where}: must be one of {', '.join(UNKNOWN_POLICIES)}, got {policy!r}")
+    return str(policy)
+
+
+def known_bounds(grid: GridMap) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``, the smallest box (half-open, cells) holding every known cell."""
+    ys, xs = np.nonzero(np.asarray(grid.occ) >= 0)
+    if xs.size == 0:
+        raise MapFileError(f"map {grid.name}: every cell is unknown; there is no known area to use")
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def crop_known(grid: GridMap) -> tuple[GridMap, tuple[int, int]]:
+    """The grid cut to :func:`known_bounds`, and the ``(x, y)`` offset of its cell (0, 0) in ``grid``.
+
+    The origin moves to the new lower-left cell (rotated by the map's yaw, as map_server's
+    origin is the lower-left pixel's pose), so every kept cell stays where it was in the world.
+    """
+    x0, y0, x1, y1 = known_bounds(grid)
+    ox, oy, yaw = grid.origin
+    dx, dy = x0 * grid.resolution, y0 * grid.resolution
+    origin = (ox + dx * math.cos(yaw) - dy * math.sin(yaw), oy + dx * math.sin(yaw) + dy * math.cos(yaw), yaw)
+    occ = np.ascontiguousarray(np.asarray(grid.occ)[y0:y1, x0:x1])
+    return GridMap(occ=occ, resolution=grid.resolution, origin=origin, name=grid.name), (x0, y0)
+
+
+def fill_unknown(grid: GridMap, policy: str = DEFAULT_UNKNOWN_POLICY, *, source: object = None,
+                 cropped: bool = False) -> GridMap:
+    """The grid with every unknown cell (-1) made ``occupied`` (100) or ``free`` (0).
+
+    ``error`` refuses a map with unknown cells, with a message that names the fix;
+    ``source`` (the map file) names the map in it; ``cropped``: the grid is already cut to its known area.
+    """
+    check_unknown_policy(policy)
+    occ = np.asarray(grid.occ)
+    unknown = occ < 0
+    n = int(unknown.sum())
+    if n == 0:
+        return grid
+    if policy == "error":
+        if cropped:
+            raise MapFileError(f"{source or grid.name}: {n} unknown cells inside the known area's bounding box "
+                               "(--unknown error, --crop-known); choose what they are with --unknown occupied|free "
+                               "(config key 'unknown:')")
+        raise MapFileError(f"{source or grid.name}: {n} unknown cells (--unknown error); {UNKNOWN_FIX}")
+    out = occ.copy()
+    out[unknown] = OCCUPIED if policy == "occupied" else FREE
+    return GridMap(occ=out, resolution=grid.resolution, origin=grid.origin, name=grid.name)

@@ -35,6 +35,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+# At import time, not inside a strategy: importing a module that defines @given tests while drawing
+# trips hypothesis's nested-@given health check (6.1xx).
+from test_codec_fuzz import mutate as codec_mutate
 
 from protocol import keys
 from protocol.bus import MemoryBus
@@ -44,6 +47,7 @@ from protocol.dialect import flysend
 from protocol.messages import MapCells, PathRequest, StepDone, StepTick
 from protocol.signing import SigningConfig, timestamp_from_seconds
 from sim_vehicles.vehicle import VehicleFramer
+from test_codec_fuzz import mutate as codec_mutate  # imported here: importing it mid-draw nests its @given
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("fuzz_decoders", ROOT / "fuzz" / "fuzz_decoders.py")
@@ -127,8 +131,6 @@ def pack(msg, src, key: bytes | None = None, ts_s: float = NOW) -> bytes:
 
 def mutate(draw, frame: bytes) -> bytes:
     """tests/test_codec_fuzz.py's mutations, at least one of them."""
-    from test_codec_fuzz import mutate as codec_mutate
-
     return codec_mutate(draw, frame, at_least=1)
 
 
@@ -200,7 +202,8 @@ def explained(before: tuple, after: tuple, handled: list, sysid: int) -> bool:
     if pos or last_step:
         ok &= "FLYSEND_STEP" in types or reboot
     if armed:
-        ok &= 400 in commands or reboot
+        # PX4: MISSION_START arms; a landed UAV disarms itself a few steps after touchdown.
+        ok &= bool(commands & {300, 400}) or reboot or "FLYSEND_STEP" in types
     if items:
         ok &= bool(types & {"MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL"}) or reboot
     if running or finished or cur:
@@ -534,7 +537,9 @@ def test_a_udpin_link_answers_a_bounded_number_of_peers():
     try:
         for s in [*senders, senders[1]]:  # senders[1] again: it becomes the newest
             s.sendto(b"x", ("127.0.0.1", ep.local_port))
-            assert ep.wait(5) and ep.recv() is not None
+            assert ep.wait(5)
+            _data, addr = ep.recv()
+            ep.add_peer(addr)  # what the SITL does once a frame from addr passed every check
         assert ep.peers == [s.getsockname() for s in (senders[4], senders[5], senders[1])]
         ep.send(b"hello")
         for s in (senders[4], senders[5], senders[1]):

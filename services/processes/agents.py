@@ -411,6 +411,7 @@ class SeekerService(_Service):
             "belief": _pack(s.belief.astype(np.int16)), "known": _pack(s.known), "sensed": _pack(s.sensed),
             "received": _pack(s.received),
             "radio": self.radio.stats(), "duplicates": s.duplicates, "silent_periods": s.silent_periods,
+            "rejections": _merged(self.ep.decoder.rejections, self.tick_decoder.rejections),
         }
 
 
@@ -433,6 +434,8 @@ class SupporterService(_Service):
         self._pending: tuple[int, int] | None = None
         self._buffer: list[tuple[str, bytes]] = []
         self._resync = False
+        self._sent_step: int | None = None
+        """Set when restored from the write-ahead checkpoint of a step whose cells were sent."""
         self.want = {keys.cells_key(spec.run_id, sid): {CLOCK_NAME: 1, process_name(sid): 1}
                      for sid in spec.seeker_ids}
         # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
@@ -466,9 +469,12 @@ class SupporterService(_Service):
                 self._wait_consumers(self.want)
                 self._resync = False
             if active:
-                msgs, _ = sup.step(k, requests, active)
-                for m in msgs:
-                    self.ep.send_cells(m)
+                if self._sent_step == k:
+                    # Restored from the write-ahead checkpoint of this step: its cells went out
+                    # before the crash and their bits are spent; never send (or count) them twice.
+                    self._sent_step = None
+                else:
+                    self._send_cells(k, sup.step(k, requests, active)[0])
                 # The seekers' barrier: they merge, plan and move while we command our vehicle.
                 self.clock.done(k, StepStatus.SENT)
                 nxt = sup.next_cell()
@@ -479,6 +485,21 @@ class SupporterService(_Service):
         report = self.report()
         self.clock.report(json.dumps(report).encode())
         return report
+
+    def _send_cells(self, k: int, msgs) -> None:
+        """Send step k's map cells, checkpointing first (write-ahead) what the gate will have counted.
+
+        A supporter killed after sending and before its end-of-step checkpoint restarts past
+        ``sup.step(k)`` with these bits spent, and does not send them again (a kill before
+        the sending ends costs those cells' budget without delivering them all: reliable
+        delivery resends what no ack confirms, and the budget holds)."""
+        batches = [(keys.cells_key(self.spec.run_id, m.seeker), self.ep.codec.encode(m)) for m in msgs]
+        if self.checkpoint is not None and batches:
+            state = self._state()
+            state["gate"], state["sent_step"] = self.ep.gate.state_after(batches), k
+            self.checkpoint.save(state)
+        for key, frames in batches:
+            self.ep.gate.publish_many(key, frames)
 
     def _gather(self) -> StepTick:
         """Wait for the next tick; seekers may be faster than it, so keep their frames."""
@@ -534,12 +555,13 @@ class SupporterService(_Service):
 
     def _state(self) -> dict:
         return {**self._common_state(), "supporter": self.supporter, "pending": self._pending,
-                "buffer": list(self._buffer), "gate": self.ep.gate.state()}
+                "buffer": list(self._buffer), "gate": self.ep.gate.state(), "sent_step": None}
 
     def _restore(self, st: dict) -> None:
         self._restore_common(st)
         self.supporter, self._pending, self._buffer = st["supporter"], st["pending"], list(st["buffer"])
         self.ep.gate.restore(st["gate"])
+        self._sent_step = st.get("sent_step")
 
     def report(self) -> dict:
         sup = self.supporter
@@ -549,10 +571,20 @@ class SupporterService(_Service):
             "wire_bytes": sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells")),
             "max_bits_per_period": st["max_bits_per_period"], "budget_refused": st["refused"],
             "radio": self.radio.stats(), "cells_resent": sup.cells_resent,
+            "rejections": _merged(self.ep.decoder.rejections),
         }
 
 
 _STEP_END = (StepStatus.OK, StepStatus.ARRIVED, StepStatus.FAILED)
+
+
+def _merged(*counters) -> dict[str, int]:
+    """Rejected frames per reason over several decoders (result.json ``rejections``)."""
+    out: dict[str, int] = {}
+    for c in counters:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return dict(sorted(out.items()))
 
 
 class ClockService:
@@ -561,7 +593,7 @@ class ClockService:
     def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
                  wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None,
                  log=None, progress_every: int = 10, ready_timeout_s: float | None = None,
-                 wall=None) -> None:
+                 wall=None, live=None, start_unix_ns: int | None = None, progress: bool = False) -> None:
         """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
         free-running for hardware in the loop — tick k is due one period after tick
         k - 1's due time on the wall clock ``now`` (passed in); a step that overruns its
@@ -576,7 +608,13 @@ class ClockService:
         ``timeout_s``) bounds that wait: then one line naming the missing agents.
 
         ``wall`` (a ``time.perf_counter``-like clock, passed in): result.json's ``wall_s`` is the
-        lockstep's wall time from tick 0 to the last report, ``extra["ready_s"]`` the wait for READY."""
+        lockstep's wall time from tick 0 to the last report, ``extra["ready_s"]`` the wait for READY.
+
+        ``live``: a sink for the wire log's channels (``services.runtime.live``); ``start_unix_ns``:
+        the run's wall-clock start, read by the caller, recorded in the log's metadata; ``progress``:
+        also log ``clock: progress step=K max=N done=D/R cells=C bits=B`` after every step (``flysend
+        launch`` shows it as a progress line)."""
+        self.progress = progress
         self._log = log if log is not None else (lambda line: print(line, flush=True))
         self.progress_every = progress_every
         self.restarts: list[dict] = []
@@ -599,13 +637,22 @@ class ClockService:
         self.writer = None
         if self.out is not None and wire_log:
             from protocol.wirelog import WireLogWriter
+            from services.runtime.recording import wall_metadata
             from services.runtime.runs import run_metadata
 
             self.out.mkdir(parents=True, exist_ok=True)
             self.writer = WireLogWriter(self.out / "wire.mcap",
-                                        metadata=run_metadata(spec.sc, spec.framework, spec.budget_cells,
-                                                              spec.trial, spec.run_id))
+                                        metadata={**run_metadata(spec.sc, spec.framework, spec.budget_cells,
+                                                                 spec.trial, spec.run_id),
+                                                  **wall_metadata(start_unix_ns)}, live=live)
+        from services.runtime.recording import BusViews
+
+        self.views = BusViews(spec.sc, spec.seeker_ids, spec.policy != "none", spec.cell_codec())
         self.step_wall_s: list[float] = []
+        from collections import Counter
+
+        self.recorder_rejections: Counter[str] = Counter()
+        """Frames the recorder logged as rejections (not signed with the run's key, bad reports)."""
         self._done_frames = 0  # frames taken from the step-report subscription
         self._tap_done = 0  # step-report frames the recorder's tap has delivered
 
@@ -634,17 +681,31 @@ class ClockService:
             frames.append((key, frame))
             self._tap_done += keys.parse_key(key)[0] == "done"
         if self.writer is None:
+            for key, frame in frames:
+                self.views.feed(key, frame)
             return
+        from protocol.signing import verify_frame
+
         for key, frame in frames:
             kind, agent = keys.parse_key(key)
             if kind == "report":
                 report = open_report(frame, self.spec.run_id, agent, self.ep.signing)
                 if report is None:
+                    self.recorder_rejections["bad_report"] += 1
                     self.writer.log_rejection(key, "bad_report", frame, step * STEP_NS, step)
                 else:
                     self.writer.log_report(key, report, step * STEP_NS, step)
+                continue
+            # With a key, a frame not signed with it is not the run's traffic: it is logged as a
+            # rejection, never as a frame (so `log inspect` counts no forger's bits as the supporter's).
+            reason = verify_frame(self.ep.signing.key, frame) if self.ep.signing is not None else None
+            if reason is not None:
+                self.recorder_rejections[reason] += 1
+                self.writer.log_rejection(key, reason, frame, step * STEP_NS, step)
             else:
                 self.writer.log_frame(key, frame, step * STEP_NS, step)
+                self.views.feed(key, frame)
+        self.views.log(self.writer, step)
         self.writer.end_step(step)
 
     def run(self) -> RunResult:
@@ -679,6 +740,9 @@ class ClockService:
                 self._record(step)
                 if self.progress_every and step % self.progress_every == 0:
                     self._log(f"clock: step {step} recorded")
+                if self.progress:
+                    self._log(f"clock: progress step={step + 1} max={max_steps} done={len(out & seekers)}/"
+                              f"{len(seekers)} cells={self.views.cells_sent} bits={self.views.cells_sent * spec.b0}")
                 if seekers <= out:
                     break
             self.ep.tick(step, RunState.FINISHED)
@@ -818,6 +882,13 @@ class ClockService:
         if self.ready_s is not None:
             res.extra["ready_s"] = self.ready_s
         res.extra["restarts"] = list(self.restarts)
+        # Frames dropped before anything acted on them, per reason, over every receiver (as the
+        # in-process run's ``rejections``); per process too, with what the recorder refused to log.
+        by_process = {process_name(a): r.get("rejections", {}) for a, r in sorted(reports.items())}
+        by_process["clock"] = _merged(self.ep.decoder.rejections)
+        res.extra["rejections"] = _merged(*by_process.values())
+        by_process["recorder"] = _merged(self.recorder_rejections)
+        res.extra["rejections_by_process"] = by_process
         if self.rate_hz:
             lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]
             res.extra["timing"] = {
