@@ -364,7 +364,8 @@ def bench_startup(plan: Plan, log: Callable[[str], None]) -> dict:
             shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(src)}
         argv = [sys.executable, "-m", "services.commands.cli", "run", "--config", "configs/terrain32.yaml",
-                "--framework", "milp1", "--budget-cells", "27", "--out", str(Path(tmp) / "run")]
+                "--framework", "milp1", "--budget-cells", "27", "--out"]
+        runs = iter(range(10**6))
 
         def measure() -> dict:
             import resource
@@ -376,8 +377,9 @@ def bench_startup(plan: Plan, log: Callable[[str], None]) -> dict:
             walls, cpus = [], []
             for _ in range(plan.startup_repeats):
                 c0, t0 = kids(), time.perf_counter()
-                subprocess.run(argv, cwd=src, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                               check=False, timeout=600)
+                # a fresh --out each time (flysend run refuses a non-empty one); a failed run is an error
+                subprocess.run(argv + [str(Path(tmp) / f"run{next(runs)}")], cwd=src, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, check=True, timeout=600)
                 walls.append(time.perf_counter() - t0)
                 cpus.append(kids() - c0)
             return {"wall_s": round(min(walls), 3), "cpu_s": round(min(cpus), 3),
