@@ -71,7 +71,6 @@ def test_launch_equals_run(tmp_path, capsys, monkeypatch, config, framework, tri
     from protocol.wirelog_read import read_log
 
     records = read_log(tmp_path / "launch" / "wire.mcap").records
-    topics = {r.topic for r in records}
     # Every frame of the run, bus and vehicle links, was signed with the launcher's key, which no
     # file of the run contains.
     from protocol.codec import frame_info
@@ -82,5 +81,6 @@ def test_launch_equals_run(tmp_path, capsys, monkeypatch, config, framework, tri
         if p.is_file():
             data = p.read_bytes()
             assert key.encode() not in data and bytes.fromhex(key) not in data, p
+    topics = {r.topic for r in records if r.encoding == "mavlink2"}
     n_vehicles = len(team.seekers) + (framework != "ui")
     assert len({t for t in topics if "/vehicle/" in t}) == 2 * n_vehicles

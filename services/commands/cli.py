@@ -26,6 +26,8 @@ COMMAND_MODULES = [
     "services.commands.cmd_bench",
     "services.commands.cmd_bench_load",
     "services.commands.cmd_sitl",
+    "services.commands.cmd_dialect",
+    "services.commands.cmd_conformance",
     "protocol.logcli",
 ]
 
@@ -47,6 +49,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench-load": ("services.commands.cmd_bench_load",
                    "load/soak benchmark: a big map, many seekers, over Zenoh (not CI)"),
     "sitl": ("services.commands.cmd_sitl", "a simulated UAV or UGV speaking MAVLink 2 over UDP"),
+    "dialect": ("services.commands.cmd_dialect",
+                "the flysend MAVLink dialect for pymavlink, mavlogdump, MAVProxy, MAVExplorer"),
+    "conformance": ("services.commands.cmd_conformance",
+                    "check a MAVLink vehicle or a third-party agent against the protocols"),
     "log": ("protocol.logcli", "inspect, recover and export wire logs (MCAP)"),
 }
 
