@@ -42,7 +42,7 @@ merged: it reports true velocities (before, zero velocities failed telemetry.vel
 def start_vehicle(kind: str = "uav", *extra: str, breaks: str | None = None) -> tuple[subprocess.Popen, int]:
     head = [sys.executable, str(FIXTURE), breaks] if breaks else [sys.executable, "-m", "services.commands.cli", "sitl"]
     seeker = ["--seeker", "1"] if kind == "ugv" else []
-    proc = subprocess.Popen([*head, kind, *seeker, "--config", str(CONFIG), "--link", "udpin:127.0.0.1:0",
+    proc = subprocess.Popen([*head, kind, *seeker, "--config", str(CONFIG), "--gcs", "udpin:127.0.0.1:0",
                              "--speedup", "5", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=ROOT, env=ENV)
     ready, _, _ = select.select([proc.stdout], [], [], 30)

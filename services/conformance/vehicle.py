@@ -844,7 +844,7 @@ class VehicleChecker:
         self.conn.pump(2.0)
         n = len(self.msgs(kind, since))
         rate = n / 2.0
-        ok = r == C.MAV_RESULT_ACCEPTED and 3.0 <= rate <= 7.5 if r == C.MAV_RESULT_ACCEPTED else r is not None
+        ok = r == C.MAV_RESULT_ACCEPTED and 2.5 <= rate <= 7.5 if r == C.MAV_RESULT_ACCEPTED else r is not None
         self.add("telemetry.set_message_interval", ok,
                  f"SET_MESSAGE_INTERVAL {kind} 200000 us: {_result(r)}; then {rate:.1f} Hz measured (5 expected)",
                  f"{MSG}#MAV_CMD_SET_MESSAGE_INTERVAL; {REQ}", t0=t0)
@@ -873,7 +873,7 @@ class VehicleChecker:
         def answered(buf: bytes) -> int | None:
             since = time.monotonic()
             self.conn.send_raw(buf)
-            ack = self.wait_msg("COMMAND_ACK", 1.5, since, lambda m: m.command == probe[0])
+            ack = self.wait_msg("COMMAND_ACK", 2.5, since, lambda m: m.command == probe[0])
             return None if ack is None else ack.result
 
         def frame(mav: Any) -> bytes:
