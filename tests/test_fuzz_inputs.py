@@ -47,6 +47,7 @@ from protocol.dialect import flysend
 from protocol.messages import MapCells, PathRequest, StepDone, StepTick
 from protocol.signing import SigningConfig, timestamp_from_seconds
 from sim_vehicles.vehicle import VehicleFramer
+from test_codec_fuzz import mutate as codec_mutate  # imported here: importing it mid-draw nests its @given
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("fuzz_decoders", ROOT / "fuzz" / "fuzz_decoders.py")
@@ -536,7 +537,9 @@ def test_a_udpin_link_answers_a_bounded_number_of_peers():
     try:
         for s in [*senders, senders[1]]:  # senders[1] again: it becomes the newest
             s.sendto(b"x", ("127.0.0.1", ep.local_port))
-            assert ep.wait(5) and ep.recv() is not None
+            assert ep.wait(5)
+            _data, addr = ep.recv()
+            ep.add_peer(addr)  # what the SITL does once a frame from addr passed every check
         assert ep.peers == [s.getsockname() for s in (senders[4], senders[5], senders[1])]
         ep.send(b"hello")
         for s in (senders[4], senders[5], senders[1]):

@@ -35,7 +35,7 @@ from services.core.seeker import Seeker
 from services.core.simulator import RunResult, SeekerResult
 from services.core.supporter import Supporter
 
-UAV_LOOKAHEAD = 64
+UAV_LOOKAHEAD = 8
 """Cells of the supporter's upcoming path loaded into the UAV's mission at once."""
 
 
@@ -98,6 +98,22 @@ def _unpack(s: str, dtype, shape) -> np.ndarray:
 
 _FROM_ENV = object()
 
+CLOCK_NAME = "clock"
+"""The clock's bus name (its step-report subscription and its recorder's tap)."""
+
+
+def wait_for_named(bus: Bus, key: str, names: dict[str, int], timeout: float) -> None:
+    """Wait until ``key`` reaches the named subscribers ({bus name: subscriptions}).
+
+    On a named Zenoh bus (``flysend launch`` and compose name every session) only the
+    named sessions' subscriptions count, so a foreign subscriber on ``flysend/**`` cannot
+    stand in for a missing consumer; elsewhere (MemoryBus, unnamed buses in tests) the
+    total is counted."""
+    if getattr(bus, "name", None) is not None:
+        bus.wait_for_subscribers(key, timeout=timeout, names=names)
+    else:
+        bus.wait_for_subscribers(key, sum(names.values()), timeout)
+
 
 def process_name(agent: int, *, vehicle: bool = False) -> str:
     """The launch plan's name of an agent's service (``supporter``, ``seekerK``) or vehicle (``uav``, ``ugvK``)."""
@@ -132,21 +148,22 @@ class _Service:
         """The last step reported done (OK, ARRIVED or FAILED)."""
         self.last_status: StepStatus | None = None
         self.observed = -1
-        self.want: dict[str, int] = {}
+        self.want: dict[str, dict[str, int]] = {}
+        """Output key -> its consumers ({bus name: subscriptions}), waited for before the first publish."""
         self.checkpoint_s = 0.0
         """Wall time spent writing checkpoints (the overhead they add to a run)."""
         # One queue for every input, the tick included: once the clock sees
         # every agent's inbox on the tick key, no agent can miss a frame.
         self.inbox = bus.subscribe(inputs + [keys.tick_key(spec.run_id)])
 
-    def _wait_consumers(self, counts: dict[str, int]) -> None:
+    def _wait_consumers(self, want: dict[str, dict[str, int]]) -> None:
         """Before the first publish: wait until each output key reaches its consumers' inboxes."""
-        for key, count in counts.items():
+        for key, names in want.items():
             try:
-                self.bus.wait_for_subscribers(key, count, self.timeout_s)
-            except BusTimeout:
-                raise ServiceError(f"agent {self.agent}: fewer than {count} subscribers on {key} "
-                                   f"after {self.timeout_s} s") from None
+                wait_for_named(self.bus, key, names, self.timeout_s)
+            except BusTimeout as exc:
+                raise ServiceError(f"agent {self.agent}: {key} does not reach its consumers "
+                                   f"({', '.join(sorted(names))}) after {self.timeout_s:g} s: {exc}") from None
 
     def _next(self):
         try:
@@ -198,7 +215,11 @@ class _Service:
         """A tick of a step we already reported: a peer was restarted and may lack our report."""
         if k == self.last_done and self.last_status is not None:
             self._wait_consumers(self.want)
+            self._resend_inputs(k)
             self.clock.done(k, self.last_status)
+
+    def _resend_inputs(self, k: int) -> None:
+        """What a peer redoing step ``k`` needs from us besides our report (a seeker: its request)."""
 
     def _resume(self) -> bool:
         """Load our checkpoint if we were restarted; whether we were."""
@@ -210,12 +231,16 @@ class _Service:
         return True
 
     def _start(self) -> None:
+        """Subscribed (in ``__init__``); once every output reaches its consumers, say READY to the
+        clock — or RESUMED after a restart. The clock ticks step 0 on every agent's READY."""
         resumed = self._resume()
         self._wait_consumers(self.want)
         if resumed:
             print(f"{process_name(self.agent)}: resumed from {self.checkpoint.path} "
                   f"(end of step {self.last_done})", flush=True)
             self.clock.done(max(self.last_done, 0), StepStatus.RESUMED)
+        else:
+            self.clock.done(0, StepStatus.READY)
 
     def _common_state(self) -> dict:
         return {"last_done": self.last_done, "last_status": self.last_status, "observed": self.observed,
@@ -255,19 +280,20 @@ class SeekerService(_Service):
         talks = spec.policy != "none"
         # Consumers: the supporter's inbox and the recorder; the clock, the
         # recorder (and the supporter) for our step reports.
-        self.want = {self.clock.done_key: 3 if talks else 2}
+        sup = {process_name(SUPPORTER_AGENT): 1} if talks else {}
+        self.want = {self.clock.done_key: {CLOCK_NAME: 2, **sup}}
         if talks:
-            self.want[self.ep.request_key] = 2
-            self.want[self.ep.ack_key] = 2
+            self.want[self.ep.request_key] = {CLOCK_NAME: 1, **sup}
+            self.want[self.ep.ack_key] = {CLOCK_NAME: 1, **sup}
 
     def _receive_until_supporter_done(self, step: int) -> None:
-        """Merge every map-cell message that arrives until the supporter reports step ``step`` done.
+        """Merge every map-cell message that arrives until the supporter says it sent step ``step``'s.
 
-        The supporter reports after its last send of the step, on the same
-        session, so nothing it sent this step is still on the way — and a lost
-        or delayed message cannot hang the lockstep. A repeated tick of this
-        step means a peer was restarted: send our request again (a restarted
-        supporter lost it).
+        The supporter reports SENT (or, from a restarted one redoing a step, OK) after its last
+        send of the step, on the same session, so nothing it sent this step is still on the way —
+        and a lost or delayed message cannot hang the lockstep. (SENT comes before its vehicle
+        command and checkpoint, which thus run while we plan and move.) A repeated tick of this
+        step means a peer was restarted: send our request again (a restarted supporter lost it).
         """
         s = self.seeker
         while True:
@@ -279,12 +305,19 @@ class SeekerService(_Service):
             elif kind == "done" and ident == SUPPORTER_AGENT:
                 for v in self.tick_decoder.feed(frame):
                     if isinstance(v, StepDone) and v.agent == SUPPORTER_AGENT and v.step == step \
-                            and v.status == StepStatus.OK:
+                            and v.status in (StepStatus.SENT, StepStatus.OK):
                         return
             elif kind == "tick":
                 for v in self.tick_decoder.feed(frame):
                     if isinstance(v, StepTick) and v.step == step and v.state == RunState.RUNNING:
                         self._send_request(step, again=True)
+
+    def _resend_inputs(self, k: int) -> None:
+        # The supporter said SENT, so we finished step k; it died before its checkpoint and redoes
+        # the step from k - 1: it needs our ack, request and REQUESTED of step k again.
+        if self.last_status == StepStatus.OK and self.spec.policy != "none" and self._last_request is not None \
+                and self._last_request.step == k:
+            self._send_request(k, again=True)
 
     def _send_request(self, k: int, *, again: bool = False) -> None:
         if again:
@@ -378,6 +411,7 @@ class SeekerService(_Service):
             "belief": _pack(s.belief.astype(np.int16)), "known": _pack(s.known), "sensed": _pack(s.sensed),
             "received": _pack(s.received),
             "radio": self.radio.stats(), "duplicates": s.duplicates, "silent_periods": s.silent_periods,
+            "rejections": _merged(self.ep.decoder.rejections, self.tick_decoder.rejections),
         }
 
 
@@ -400,9 +434,13 @@ class SupporterService(_Service):
         self._pending: tuple[int, int] | None = None
         self._buffer: list[tuple[str, bytes]] = []
         self._resync = False
-        self.want = {keys.cells_key(spec.run_id, sid): 2 for sid in spec.seeker_ids}
+        self._sent_step: int | None = None
+        """Set when restored from the write-ahead checkpoint of a step whose cells were sent."""
+        self.want = {keys.cells_key(spec.run_id, sid): {CLOCK_NAME: 1, process_name(sid): 1}
+                     for sid in spec.seeker_ids}
         # the clock, the recorder, our own inbox and every seeker (our report is their barrier)
-        self.want[self.clock.done_key] = 3 + len(spec.seeker_ids)
+        self.want[self.clock.done_key] = {CLOCK_NAME: 2, process_name(SUPPORTER_AGENT): 1,
+                                          **{process_name(sid): 1 for sid in spec.seeker_ids}}
 
     def run(self) -> dict:
         self._start()
@@ -431,9 +469,14 @@ class SupporterService(_Service):
                 self._wait_consumers(self.want)
                 self._resync = False
             if active:
-                msgs, _ = sup.step(k, requests, active)
-                for m in msgs:
-                    self.ep.send_cells(m)
+                if self._sent_step == k:
+                    # Restored from the write-ahead checkpoint of this step: its cells went out
+                    # before the crash and their bits are spent; never send (or count) them twice.
+                    self._sent_step = None
+                else:
+                    self._send_cells(k, sup.step(k, requests, active)[0])
+                # The seekers' barrier: they merge, plan and move while we command our vehicle.
+                self.clock.done(k, StepStatus.SENT)
                 nxt = sup.next_cell()
                 path = [nxt] + sup.nav.upcoming(nxt, UAV_LOOKAHEAD - 1)
                 self._vehicle("set_path", self.link.set_path, path)
@@ -442,6 +485,21 @@ class SupporterService(_Service):
         report = self.report()
         self.clock.report(json.dumps(report).encode())
         return report
+
+    def _send_cells(self, k: int, msgs) -> None:
+        """Send step k's map cells, checkpointing first (write-ahead) what the gate will have counted.
+
+        A supporter killed after sending and before its end-of-step checkpoint restarts past
+        ``sup.step(k)`` with these bits spent, and does not send them again (a kill before
+        the sending ends costs those cells' budget without delivering them all: reliable
+        delivery resends what no ack confirms, and the budget holds)."""
+        batches = [(keys.cells_key(self.spec.run_id, m.seeker), self.ep.codec.encode(m)) for m in msgs]
+        if self.checkpoint is not None and batches:
+            state = self._state()
+            state["gate"], state["sent_step"] = self.ep.gate.state_after(batches), k
+            self.checkpoint.save(state)
+        for key, frames in batches:
+            self.ep.gate.publish_many(key, frames)
 
     def _gather(self) -> StepTick:
         """Wait for the next tick; seekers may be faster than it, so keep their frames."""
@@ -497,12 +555,13 @@ class SupporterService(_Service):
 
     def _state(self) -> dict:
         return {**self._common_state(), "supporter": self.supporter, "pending": self._pending,
-                "buffer": list(self._buffer), "gate": self.ep.gate.state()}
+                "buffer": list(self._buffer), "gate": self.ep.gate.state(), "sent_step": None}
 
     def _restore(self, st: dict) -> None:
         self._restore_common(st)
         self.supporter, self._pending, self._buffer = st["supporter"], st["pending"], list(st["buffer"])
         self.ep.gate.restore(st["gate"])
+        self._sent_step = st.get("sent_step")
 
     def report(self) -> dict:
         sup = self.supporter
@@ -512,10 +571,20 @@ class SupporterService(_Service):
             "wire_bytes": sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells")),
             "max_bits_per_period": st["max_bits_per_period"], "budget_refused": st["refused"],
             "radio": self.radio.stats(), "cells_resent": sup.cells_resent,
+            "rejections": _merged(self.ep.decoder.rejections),
         }
 
 
 _STEP_END = (StepStatus.OK, StepStatus.ARRIVED, StepStatus.FAILED)
+
+
+def _merged(*counters) -> dict[str, int]:
+    """Rejected frames per reason over several decoders (result.json ``rejections``)."""
+    out: dict[str, int] = {}
+    for c in counters:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return dict(sorted(out.items()))
 
 
 class ClockService:
@@ -523,14 +592,29 @@ class ClockService:
 
     def __init__(self, spec: RunSpec, bus: Bus, out_dir: str | Path | None, *, timeout_s: float = 60.0,
                  wire_log: bool = True, signing=None, rate_hz: float | None = None, now=None, sleep=None,
-                 log=None, progress_every: int = 10) -> None:
+                 log=None, progress_every: int = 10, ready_timeout_s: float | None = None,
+                 wall=None, live=None, start_unix_ns: int | None = None, progress: bool = False) -> None:
         """``rate_hz`` None: lockstep (tick as soon as every agent is done). A rate:
         free-running for hardware in the loop — tick k is due one period after tick
         k - 1's due time on the wall clock ``now`` (passed in); a step that overruns its
         period is counted and the schedule slips. Jitter = |tick time - due time|.
 
         ``log(line)`` gets one line per restart learnt of and ``step K recorded``
-        every ``progress_every`` steps (0: never); default: print to stdout."""
+        every ``progress_every`` steps (0: never); default: print to stdout.
+
+        Start: the clock ticks step 0 once every agent of the run said READY (or RESUMED) on its
+        step-report key — by identity, the key's agent and the message's agent agreeing, and signed
+        when signing is on; anything else on the bus does not count. ``ready_timeout_s`` (default
+        ``timeout_s``) bounds that wait: then one line naming the missing agents.
+
+        ``wall`` (a ``time.perf_counter``-like clock, passed in): result.json's ``wall_s`` is the
+        lockstep's wall time from tick 0 to the last report, ``extra["ready_s"]`` the wait for READY.
+
+        ``live``: a sink for the wire log's channels (``services.runtime.live``); ``start_unix_ns``:
+        the run's wall-clock start, read by the caller, recorded in the log's metadata; ``progress``:
+        also log ``clock: progress step=K max=N done=D/R cells=C bits=B`` after every step (``flysend
+        launch`` shows it as a progress line)."""
+        self.progress = progress
         self._log = log if log is not None else (lambda line: print(line, flush=True))
         self.progress_every = progress_every
         self.restarts: list[dict] = []
@@ -544,18 +628,31 @@ class ClockService:
         self.bus = bus
         self.out = Path(out_dir) if out_dir is not None else None
         self.timeout_s = timeout_s
+        self.ready_timeout_s = timeout_s if ready_timeout_s is None else ready_timeout_s
+        self._wall = wall
+        self.wall_s: float | None = None
+        self.ready_s: float | None = None
         self.ep = ClockEndpoint(bus, spec.run_id, spec.cell_codec(), spec.map_size, signing=signing)
         self.tap = bus.subscribe(keys.all_keys(spec.run_id))
         self.writer = None
         if self.out is not None and wire_log:
             from protocol.wirelog import WireLogWriter
+            from services.runtime.recording import wall_metadata
             from services.runtime.runs import run_metadata
 
             self.out.mkdir(parents=True, exist_ok=True)
             self.writer = WireLogWriter(self.out / "wire.mcap",
-                                        metadata=run_metadata(spec.sc, spec.framework, spec.budget_cells,
-                                                              spec.trial, spec.run_id))
+                                        metadata={**run_metadata(spec.sc, spec.framework, spec.budget_cells,
+                                                                 spec.trial, spec.run_id),
+                                                  **wall_metadata(start_unix_ns)}, live=live)
+        from services.runtime.recording import BusViews
+
+        self.views = BusViews(spec.sc, spec.seeker_ids, spec.policy != "none", spec.cell_codec())
         self.step_wall_s: list[float] = []
+        from collections import Counter
+
+        self.recorder_rejections: Counter[str] = Counter()
+        """Frames the recorder logged as rejections (not signed with the run's key, bad reports)."""
         self._done_frames = 0  # frames taken from the step-report subscription
         self._tap_done = 0  # step-report frames the recorder's tap has delivered
 
@@ -584,26 +681,40 @@ class ClockService:
             frames.append((key, frame))
             self._tap_done += keys.parse_key(key)[0] == "done"
         if self.writer is None:
+            for key, frame in frames:
+                self.views.feed(key, frame)
             return
+        from protocol.signing import verify_frame
+
         for key, frame in frames:
             kind, agent = keys.parse_key(key)
             if kind == "report":
                 report = open_report(frame, self.spec.run_id, agent, self.ep.signing)
                 if report is None:
+                    self.recorder_rejections["bad_report"] += 1
                     self.writer.log_rejection(key, "bad_report", frame, step * STEP_NS, step)
                 else:
                     self.writer.log_report(key, report, step * STEP_NS, step)
+                continue
+            # With a key, a frame not signed with it is not the run's traffic: it is logged as a
+            # rejection, never as a frame (so `log inspect` counts no forger's bits as the supporter's).
+            reason = verify_frame(self.ep.signing.key, frame) if self.ep.signing is not None else None
+            if reason is not None:
+                self.recorder_rejections[reason] += 1
+                self.writer.log_rejection(key, reason, frame, step * STEP_NS, step)
             else:
                 self.writer.log_frame(key, frame, step * STEP_NS, step)
+                self.views.feed(key, frame)
+        self.views.log(self.writer, step)
         self.writer.end_step(step)
 
     def run(self) -> RunResult:
         spec = self.spec
         agents = spec.agents
         seekers = set(spec.seeker_ids)
-        # Every agent subscribes to ticks last, so once all of them (and our
-        # recorder) match the tick key, every input of every agent is declared.
-        self.bus.wait_for_subscribers(self.ep.tick_key, len(agents) + 1, self.timeout_s)
+        w0 = self._wall() if self._wall else None
+        self._wait_ready(agents)
+        w1 = self._wall() if self._wall else None
         max_steps = spec.sc.max_steps
         step = 0
         t0 = self._now() if self.rate_hz else 0.0
@@ -629,6 +740,9 @@ class ClockService:
                 self._record(step)
                 if self.progress_every and step % self.progress_every == 0:
                     self._log(f"clock: step {step} recorded")
+                if self.progress:
+                    self._log(f"clock: progress step={step + 1} max={max_steps} done={len(out & seekers)}/"
+                              f"{len(seekers)} cells={self.views.cells_sent} bits={self.views.cells_sent * spec.b0}")
                 if seekers <= out:
                     break
             self.ep.tick(step, RunState.FINISHED)
@@ -637,12 +751,40 @@ class ClockService:
         finally:
             if self.writer is not None:
                 self.writer.close()
+        if self._wall:
+            self.ready_s, self.wall_s = round(w1 - w0, 4), round(self._wall() - w1, 4)
         res = self.result(reports, step)
         if self.out is not None:
             from services.runtime.runs import write_result
 
             write_result(res, self.out)
         return res
+
+    def _wait_ready(self, agents: list[int]) -> None:
+        """Until every agent said READY (or RESUMED: restarted before the run began); see ``__init__``."""
+        import time
+
+        deadline = time.monotonic() + self.ready_timeout_s
+        ready: set[int] = set()
+        while set(agents) - ready:
+            left = deadline - time.monotonic()
+            try:
+                if left <= 0:
+                    raise BusTimeout
+                d = self._next_done(left)
+            except BusTimeout:
+                missing = ", ".join(process_name(a) for a in sorted(set(agents) - ready))
+                raise ServiceError(f"clock: no READY from {missing} within {self.ready_timeout_s:g} s "
+                                   f"(not started, or not on this bus?)") from None
+            if d.agent in agents and d.status in (StepStatus.READY, StepStatus.RESUMED):
+                ready.add(d.agent)
+        # Each READY left its agent after that agent's subscriptions (the tick included) on the
+        # same session; on a named bus also see each agent's inbox on the tick key.
+        names = {CLOCK_NAME: 1, **{process_name(a): 1 for a in agents}}
+        try:
+            wait_for_named(self.bus, self.ep.tick_key, names, self.ready_timeout_s)
+        except BusTimeout as exc:
+            raise ServiceError(f"clock: the tick does not reach every agent: {exc}") from None
 
     def _wait_done(self, step: int, agents: list[int]) -> set[int]:
         """Every agent's StepDone(step); returns the seekers that are out (ARRIVED or FAILED)."""
@@ -671,9 +813,13 @@ class ClockService:
         if vehicle:
             return
         try:
-            self.bus.wait_for_subscribers(self.ep.tick_key, inboxes, self.timeout_s)
+            if getattr(self.bus, "name", None) is not None:
+                # RESUMED left after its new inbox was declared; see that inbox (by name) on the tick key.
+                wait_for_named(self.bus, self.ep.tick_key, {name: 1}, self.timeout_s)
+            else:
+                self.bus.wait_for_subscribers(self.ep.tick_key, inboxes, self.timeout_s)
         except BusTimeout:
-            raise ServiceError(f"clock: {name} resumed but fewer than {inboxes} inboxes hear the tick "
+            raise ServiceError(f"clock: {name} resumed but its inbox does not hear the tick "
                                f"after {self.timeout_s} s") from None
         self.ep.tick(step, state)
 
@@ -732,7 +878,17 @@ class ClockService:
             link["models"] = spec.sc.links.to_json()
         res.extra["link"] = link
         res.extra["processes"] = True
+        res.wall_s = self.wall_s
+        if self.ready_s is not None:
+            res.extra["ready_s"] = self.ready_s
         res.extra["restarts"] = list(self.restarts)
+        # Frames dropped before anything acted on them, per reason, over every receiver (as the
+        # in-process run's ``rejections``); per process too, with what the recorder refused to log.
+        by_process = {process_name(a): r.get("rejections", {}) for a, r in sorted(reports.items())}
+        by_process["clock"] = _merged(self.ep.decoder.rejections)
+        res.extra["rejections"] = _merged(*by_process.values())
+        by_process["recorder"] = _merged(self.recorder_rejections)
+        res.extra["rejections_by_process"] = by_process
         if self.rate_hz:
             lat = sorted(abs(x) * 1000 for x in self.tick_times) or [0.0]
             res.extra["timing"] = {
