@@ -53,7 +53,8 @@ from protocol.zenoh_bus import ZenohBus
 from protocol.zenoh_config import ZenohEndpoint, free_tcp_port, tcp_endpoint
 from services.conformance.report import Check, Report
 from services.core.scenario import FRAMEWORKS, Team
-from services.processes.agents import RunSpec, SeekerService, ServiceError, SupporterService
+from services.processes.agents import (CLOCK_NAME, RunSpec, SeekerService, ServiceError, SupporterService,
+                                       process_name)
 
 SPEC = "docs/protocol.md"
 ROOT = Path(__file__).resolve().parents[2]
@@ -107,12 +108,13 @@ def check_agent_from_args(args: argparse.Namespace) -> Report:
 
 
 def _signing(key: bytes | None, link_id: int = 0) -> SigningConfig | None:
+    """Bus signing as a flysend process signs (cmd_service): the monotonic clock shifted to the signing
+    epoch, so timestamps are wall-clock-like and within every receiver's 60 s bounds."""
     if key is None:
         return None
-    import itertools
+    from protocol.mavlink_link import clock_signing, signing_offset
 
-    ticks = itertools.count(1)
-    return SigningConfig(key, link_id, lambda: next(ticks))
+    return clock_signing(key, time.monotonic, signing_offset(time.time(), time.monotonic()), link_id)
 
 
 def _spec(opts: AgentOptions) -> RunSpec:
@@ -164,7 +166,11 @@ class _VehicleServer:
                 continue
             while (got := self.ep.recv()) is not None:
                 data, addr = got
-                for frame, broadcast in self.framer.feed(data, time.monotonic()):
+                accepted = self.framer.decoder.accepted
+                replies = self.framer.feed(data, time.monotonic())
+                if self.framer.decoder.accepted > accepted and hasattr(self.ep, "add_peer"):
+                    self.ep.add_peer(addr)  # a peer only once a frame passed every check (as flysend sitl)
+                for frame, broadcast in replies:
                     if broadcast:
                         self.ep.send(frame)
                     else:
@@ -228,7 +234,8 @@ def check_agent(opts: AgentOptions) -> Report:
 def _execute(run: _Run, play: RunSpec) -> None:
     spec, opts, key = run.spec, run.opts, run.key
     port = free_tcp_port()
-    router = ZenohBus(ZenohEndpoint(mode="router", listen=(tcp_endpoint(port),)))
+    # Sessions named as flysend names them (docs/protocol.md §2): their tokens say whose they are.
+    router = ZenohBus(ZenohEndpoint(mode="router", listen=(tcp_endpoint(port),)), name=CLOCK_NAME)
     threads: list[threading.Thread] = []
     buses: list[ZenohBus] = [router]
     vehicle = None
@@ -242,7 +249,7 @@ def _execute(run: _Run, play: RunSpec) -> None:
         played = [a for a in spec.agents if a != run.agent]
         services = []
         for a in played:
-            bus = ZenohBus(ZenohEndpoint(mode="client", connect=(tcp_endpoint(port),)))
+            bus = ZenohBus(ZenohEndpoint(mode="client", connect=(tcp_endpoint(port),)), name=process_name(a))
             buses.append(bus)
             link = _inprocess_link(spec, a, key)
             link.connect(opts.timeout_s)
@@ -349,14 +356,32 @@ def _clock(run: _Run, router: ZenohBus, clock: ClockEndpoint, tap, proc: subproc
     spec, opts = run.spec, run.opts
     agents = spec.agents
     t0 = time.monotonic()
+    ready: set[int] = set()
+    deadline = t0 + opts.timeout_s
+    while set(agents) - ready and time.monotonic() < deadline:
+        try:
+            d = clock.next_done(max(0.01, deadline - time.monotonic()))
+        except BusTimeout:
+            break
+        run.dones[d.step][d.agent] = d.status
+        if d.status == StepStatus.READY:
+            ready.add(d.agent)
+    me = process_name(run.agent)
+    run.add("agent.ready", run.agent in ready,
+            f"FLYSEND_STEP_DONE(0, READY) from {me} {time.monotonic() - t0:.1f} s after the start" if run.agent in ready
+            else f"no READY from {me} within {opts.timeout_s:g} s (exit status {proc.poll()})", "2 and 5 (READY)")
     try:
-        router.wait_for_subscribers(clock.tick_key, len(agents) + 1, opts.timeout_s)
+        router.wait_for_subscribers(clock.tick_key, timeout=opts.timeout_s,
+                                    names={CLOCK_NAME: 1, **{process_name(a): 1 for a in agents}})
         run.add("agent.subscribes", True, f"every agent's inbox hears {clock.tick_key} "
                 f"{time.monotonic() - t0:.1f} s after the start", "2 (subscriptions and their tokens)")
     except BusTimeout as exc:
-        run.add("agent.subscribes", False, f"{exc} (did the agent declare its liveliness tokens, or die? "
-                f"exit status {proc.poll()})", "2 (subscriptions and their tokens)")
+        run.add("agent.subscribes", False, f"{exc} (did the agent declare its liveliness tokens, named "
+                f"{me}-n-…, or die? exit status {proc.poll()})", "2 (subscriptions and their tokens)")
         raise ServiceError("the agent under test never joined the run") from None
+    if set(agents) - ready:
+        raise ServiceError(f"no READY from {sorted(set(agents) - ready)}" + (f"; {'; '.join(run.errors)}"
+                                                                              if run.errors else ""))
     step = 0
     seekers = set(spec.seeker_ids)
     for step in range(opts.steps):

@@ -32,7 +32,7 @@ XML = HERE.parents[1] / "protocol" / "dialect" / "flysend.xml"
 COMPANION = 191
 SIGNING_EPOCH = 1420070400
 RUNNING, FINISHED = 0, 1
-OK, ARRIVED, FAILED, REQUESTED = 0, 1, 2, 3
+OK, ARRIVED, FAILED, REQUESTED, READY, SENT = 0, 1, 2, 3, 6, 7
 POSITION_ONLY = 0b110111111000
 WP_PER_FRAME, CELL_BYTES, PATCH_PER_FRAME = 58, 244, 242
 
@@ -83,7 +83,7 @@ class Seeker:
         self.keys = {"tick": f"{pre}/clock/tick", "done": f"{pre}/clock/done/{self.k}", "sup_done": f"{pre}/clock/done/0",
                      "request": f"{pre}/seeker/{self.k}/request", "cells": f"{pre}/seeker/{self.k}/cells",
                      "ack": f"{pre}/seeker/{self.k}/ack", "report": f"{pre}/report/{self.k}"}
-        # Bus: one packer (signing timestamps a counter from 1, §8), one parser per key (replay windows, §8).
+        # Bus: one packer (signing timestamps from the wall clock, §8), one parser per key (replay windows, §8).
         self.bus_out = d.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION)
         self.bus_in = {}
         # Vehicle link: the same ids, wall-clock signing timestamps (§7, §8).
@@ -91,7 +91,8 @@ class Seeker:
         self.veh_in = d.MAVLink(None)
         self.veh_in.robust_parsing = True
         if self.key is not None:
-            for mav, ts in ((self.bus_out, 1), (self.veh_out, int((time.time() - SIGNING_EPOCH) * 100_000))):
+            now = int((time.time() - SIGNING_EPOCH) * 100_000)
+            for mav, ts in ((self.bus_out, now), (self.veh_out, now)):
                 mav.signing.secret_key, mav.signing.sign_outgoing = self.key, True
                 mav.signing.link_id, mav.signing.timestamp = 0, ts
             self.veh_in.signing.secret_key = self.key  # unsigned and wrongly signed frames are dropped
@@ -107,7 +108,7 @@ class Seeker:
         conf.insert_json5("scouting/multicast/enabled", "false")
         self.session = zenoh.open(conf)
         self.pubs = {}
-        token_id = uuid.uuid4().hex  # one id for the whole subscription (§2)
+        token_id = f"seeker{self.k}-n-{uuid.uuid4().hex}"  # named, one id for the whole subscription (§2)
         self.subs, self.tokens = [], []
         for expr in (self.keys["cells"], self.keys["sup_done"], self.keys["tick"]):  # the tick last
             self.subs.append(self.session.declare_subscriber(
@@ -346,7 +347,7 @@ class Seeker:
                 if t == "FLYSEND_MAP_CELLS" and key == self.keys["cells"] and m.seeker == self.k:
                     self.on_cells(m)
                 elif t == "FLYSEND_STEP_DONE" and key == self.keys["sup_done"] and m.agent == 0 and m.step == k \
-                        and m.status == OK:
+                        and m.status in (SENT, OK):
                     return
                 elif t == "FLYSEND_STEP" and m.step == k and m.state == RUNNING:
                     self.acked = (None, 0)
@@ -372,6 +373,7 @@ def main(argv: list[str]) -> int:
     s = Seeker(run, d)
     s.open_bus()
     s.open_vehicle()
+    s.done(0, READY)  # subscribed (tick last); the clock starts on every agent's READY (§5)
     print(f"minimal seeker {s.k} ready", flush=True)
     s.run_steps()
     print(f"minimal seeker {s.k} done at {s.pos}", flush=True)
