@@ -62,7 +62,7 @@ def test_lawnmower_hand_checked():
     assert lawnmower_waypoints(5, 5, 7) == [(2, 2)]
 
 
-def test_utility_eq9_hand_checked():
+def test_utility_eq8_hand_checked():
     # spread ||q_v - q_1|| = 5, reach ||q_v - p_h|| = 4
     u = utility(0.5, [(0, 0), (1, 1), (3, 4)], (3, 0), 0.4, 0.6)
     assert u == pytest.approx(0.4 * 0.5 + 0.6 * 5 / 4)
@@ -71,7 +71,7 @@ def test_utility_eq9_hand_checked():
     assert utility(0.0, [(0, 0), (0, 6)], (0, 3), 0.0, 1.0) == pytest.approx(2.0)
 
 
-def test_select_waypoints_eq10():
+def test_select_waypoints_eq9():
     p_h = (0, 0)
     chis = {1: [(1, 0), (4, 0)], 2: [(0, 3), (0, 9)], 3: []}
     eps = {1: 0.5, 2: 0.9, 3: 1.0}
@@ -92,7 +92,7 @@ way = st.tuples(st.integers(0, 15), st.integers(0, 15))
 
 @settings(max_examples=100, deadline=None)
 @given(way, st.lists(way, min_size=1, max_size=6, unique=True))
-def test_exploration_path_eq11_reverse_order(p_h, chi):
+def test_exploration_path_eq10_reverse_order(p_h, chi):
     path = exploration_path(p_h, chi)
     full = [p_h] + path
     assert all(cheb(a, b) <= 1 for a, b in zip(full, full[1:]))
@@ -119,7 +119,7 @@ def fly(st_, pos, n):
     return pos, out
 
 
-def test_eq12_default_when_chi_star_empty():
+def test_eq11_default_when_chi_star_empty():
     s = state()
     s.decide((), (10, 9))
     assert s.mode == "default"
@@ -130,21 +130,65 @@ def test_eq12_default_when_chi_star_empty():
     assert cells == [(16, 7), (15, 7), (14, 7)]  # then the default motion from there
 
 
-def test_eq12_continue_when_unchanged_and_replan_when_changed():
+def test_eq11_continue_when_unchanged_and_replan_when_changed():
     s = state()
     chi = ((5, 5), (9, 12))
-    s.decide(chi, (0, 0))
+    assert s.decide(chi, (0, 0), 1) == "new"
     assert s.mode == "explore"
     planned = exploration_path((0, 0), chi)
     assert s.queue == planned
     pos, _ = fly(s, (0, 0), 3)
-    s.decide(chi, pos)  # chi*(t) == chi*(t-1): keep pi_chi*(t-1)
+    assert s.decide(chi, pos, 1) == "keep"  # chi*(t) == chi*(t-1): keep pi_chi*(t-1)
     assert s.queue == planned[3:]
     chi2 = ((5, 5), (12, 2))
-    s.decide(chi2, pos)  # changed: new path from the current position
+    assert s.decide(chi2, pos, 1) == "new"  # (12, 2) is nowhere near the rest of the path: new path
     assert s.mode == "explore" and s.queue == exploration_path(pos, chi2)
-    s.decide((), pos)  # empty: back to the default path
+    assert s.decide((), pos) == "default"  # empty: back to the default path
     assert s.mode == "default"
+    assert s.cases == {"default": 1, "keep": 1, "new": 2}
+
+
+def test_eq11_same_chi_is_the_same_seeker_with_the_path_still_serving_it():
+    """Our reading of chi*(t) = chi*(t-1) (docs/decisions.md), pinned.
+
+    The seeker re-samples its way-points every m cells from where it stands, so
+    they shift by a cell or two each step: that is still the same chi*, as long
+    as the same seeker won and the rest of the supporter's path brings every
+    way-point into its n_h window. Another seeker, or a way-point the rest of
+    the path will not see, is a new chi*.
+    """
+    s = state(w=32, h=32, n_h=7)
+    chi = ((10, 10), (13, 10), (16, 10), (19, 10))
+    assert s.decide(chi, (2, 2), 1) == "new"
+    pos, _ = fly(s, (2, 2), 2)
+    rest = list(s.queue)
+    shifted = ((11, 10), (14, 10), (17, 11), (20, 10))  # re-sampled one cell on: not the same tuple
+    assert shifted != chi
+    assert s.decide(shifted, pos, 1) == "keep" and s.queue == rest
+    assert s.decide(shifted, pos, 2) == "new"  # another seeker won the argmax of eq. (9)
+    pos, _ = fly(s, pos, 1)
+    far = ((11, 10), (14, 10), (17, 25))  # the seeker re-planned over the top: (17, 25) is out of reach
+    assert s.decide(far, pos, 2) == "new"
+    assert s.queue == exploration_path(pos, far)
+
+
+way32 = st.tuples(st.integers(0, 31), st.integers(0, 31))
+
+
+@settings(max_examples=100, deadline=None)
+@given(way32, st.lists(way32, min_size=1, max_size=6, unique=True), st.lists(way32, min_size=1, max_size=6),
+       st.integers(0, 20))
+def test_eq11_keep_iff_the_remaining_path_sees_every_waypoint(p_h, chi, chi2, flown):
+    """Oracle: keep exactly when some cell of the remaining path has each new way-point in its window."""
+    s = state(w=32, h=32, n_h=7)
+    s.decide(tuple(chi), p_h, 1)
+    pos, _ = fly(s, p_h, min(flown, len(s.queue)))
+    rest = list(s.queue)
+    window = {(x + dx, y + dy) for x, y in rest for dx in range(-3, 4) for dy in range(-3, 4)}
+    expect = bool(rest) and all(q in window for q in chi2)
+    case = s.decide(tuple(chi2), pos, 1)
+    assert case == ("keep" if expect else "new")
+    assert s.queue == (rest if expect else exploration_path(pos, chi2))
 
 
 @settings(max_examples=80, deadline=None)

@@ -68,8 +68,17 @@ def default_cycle(waypoints: Sequence[Cell]) -> tuple[list[Cell], list[int]]:
     return cells, index
 
 
+def unexplored_waypoints(waypoints: Sequence[Cell], known) -> list[Cell]:
+    """chi^s(t) = rho(pi_hat^s, m) ∩ M^h_u(t), eq. (7): the way-points the supporter has not explored.
+
+    ``known`` is the supporter's explored set M^h_e as a ``[y, x]`` boolean grid;
+    the seeker's order (towards its goal) is kept.
+    """
+    return [q for q in waypoints if not known[q[1], q[0]]]
+
+
 def utility(epsilon: float, chi: Sequence[Cell], p_h: Cell, w1: float, w2: float) -> float:
-    """Agent-specific utility U^s, eq. (9).
+    """Agent-specific utility U^s, eq. (8).
 
     ``chi`` = (q_1..q_v) ordered from the seeker towards its goal. The second
     term compares the spread of the way-points with how far the last one is
@@ -84,7 +93,7 @@ def utility(epsilon: float, chi: Sequence[Cell], p_h: Cell, w1: float, w2: float
 
 def select_waypoints(chis: Mapping[int, Sequence[Cell]], epsilons: Mapping[int, float], p_h: Cell,
                      w1: float, w2: float) -> tuple[int | None, tuple[Cell, ...]]:
-    """chi*(t) = argmax over active seekers of U^s, eq. (10).
+    """chi*(t) = argmax over active seekers of U^s, eq. (9).
 
     Seekers with an empty chi^s take no part; ties go to the lowest seeker id.
     Returns (seeker id, chi*) or (None, ()) when every chi^s is empty.
@@ -105,7 +114,7 @@ def select_waypoints(chis: Mapping[int, Sequence[Cell]], epsilons: Mapping[int, 
 
 
 def exploration_path(p_h: Cell, chi: Sequence[Cell]) -> list[Cell]:
-    """pi^h_chi*(t), eq. (11): visit chi* in reverse order, q_v first, ending at q_1.
+    """pi^h_chi*(t), eq. (10): visit chi* in reverse order, q_v first, ending at q_1.
 
     The concatenation of optimal supporter paths p_h -> q_v -> ... -> q_1
     (excluding ``p_h``).
@@ -113,11 +122,37 @@ def exploration_path(p_h: Cell, chi: Sequence[Cell]) -> list[Cell]:
     return concat_paths(p_h, list(reversed(chi)))
 
 
+def serves(path: Sequence[Cell], chi: Sequence[Cell], n_h: int) -> bool:
+    """Whether flying ``path`` explores every way-point of ``chi``.
+
+    A way-point is explored when it falls in the supporter's n_h x n_h window at
+    some cell of the path (Chebyshev distance <= n_h // 2). Our reading of
+    "chi*(t) = chi*(t-1)" in eq. (11) (docs/decisions.md): the supporter's
+    remaining exploration path still serves chi*(t).
+    """
+    if not chi:
+        return True
+    if not path:
+        return False
+    half = n_h // 2
+    xs = [c[0] for c in path]
+    ys = [c[1] for c in path]
+    for qx, qy in chi:
+        if not any(abs(qx - x) <= half and abs(qy - y) <= half for x, y in zip(xs, ys)):
+            return False
+    return True
+
+
+EXPLORATION_CASES = ("default", "keep", "new")
+"""The three cases of eq. (11), as counted in result.json's ``exploration``."""
+
+
 @dataclass
 class ExplorationState:
-    """The switch of eq. (12) and the return to the default path.
+    """The switch of eq. (11) and the return to the default path.
 
-    ``mode`` is "default" or "explore"; ``queue`` holds the cells still to fly.
+    ``mode`` is "default" or "explore"; ``queue`` holds the cells still to fly;
+    ``cases`` counts the steps that took each case of eq. (11).
     """
 
     width: int
@@ -126,6 +161,8 @@ class ExplorationState:
     lambda1: float
     mode: str = "default"
     chi_prev: tuple[Cell, ...] = ()
+    sid_prev: int | None = None
+    cases: dict[str, int] = field(default_factory=lambda: dict.fromkeys(EXPLORATION_CASES, 0))
     queue: list[Cell] = field(default_factory=list)
     cycle: list[Cell] = field(init=False)
     cycle_wp_index: list[int] = field(init=False)
@@ -145,17 +182,39 @@ class ExplorationState:
         self.cycle_pos = target_idx
         self.mode = "default"
 
-    def decide(self, chi_star: tuple[Cell, ...], p_h: Cell) -> None:
-        """Apply eq. (12) for this step given chi*(t) and the supporter's position."""
+    def same_chi(self, sid: int | None, chi_star: Sequence[Cell]) -> bool:
+        """chi*(t) = chi*(t-1) as eq. (11) means it (our reading, docs/decisions.md).
+
+        The seeker re-samples its way-points every m cells from where it stands,
+        so the literal tuple changes every step. The paper's intent is "the
+        request the supporter is already flying for": the same seeker won the
+        argmax of eq. (9), the supporter is still on its exploration path, and
+        the rest of that path still brings every way-point of chi*(t) into the
+        supporter's window (:func:`serves`).
+        """
+        return (sid is not None and sid == self.sid_prev and self.mode == "explore" and bool(self.queue)
+                and serves(self.queue, chi_star, self.n_h))
+
+    def decide(self, chi_star: tuple[Cell, ...], p_h: Cell, sid: int | None = None) -> str:
+        """Apply eq. (11) for this step given chi*(t), its seeker and the supporter's position.
+
+        Returns the case taken ("default", "keep" or "new") and counts it.
+        """
         if not chi_star:
+            case = "default"
             if self.mode != "default" or self.cycle_pos is None:
                 self._join_default(p_h)
-        elif chi_star == self.chi_prev and self.mode == "explore" and self.queue:
-            pass  # keep pi_chi*(t-1)
+            sid = None
+        elif self.same_chi(sid, chi_star):
+            case = "keep"  # pi_chi*(t-1)
         else:
+            case = "new"
             self.queue = exploration_path(p_h, chi_star)
             self.mode = "explore"
-        self.chi_prev = chi_star
+        self.chi_prev = tuple(chi_star)
+        self.sid_prev = sid
+        self.cases[case] += 1
+        return case
 
     def follow_default(self, p_h: Cell) -> None:
         """For the index-0 frameworks: the supporter never leaves its default path."""

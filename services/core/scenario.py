@@ -1,6 +1,6 @@
 """A scenario as the core sees it: the map, the paper's parameters, the team, the run settings.
 
-Pure data and arithmetic (eq. (15)'s b0); reading configs from files is
+Pure data and arithmetic (b0, the bits per cell of Section III-B); reading configs from files is
 ``services.runtime.config``.
 """
 from __future__ import annotations

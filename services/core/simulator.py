@@ -10,7 +10,7 @@ Step order (one step = one period unit; documented in docs/decisions.md):
    paths); the run ends when R_a is empty or the step limit is reached;
 3. **request** — every active seeker plans pi_hat on its belief (eq. 4) and
    sends (eps, rho) of eqs. (5)-(6) to the supporter (every framework but UI);
-4. **support** — the supporter decides where to fly (eqs. 8-12, index 1 only)
+4. **support** — the supporter decides where to fly (eqs. 7-11, index 1 only)
    and what to send (FI: its current observation; MILP: eqs. 12-15, every T
    steps): exactly one map-cell message per active seeker, possibly empty;
 5. **receive** — seekers merge the received cells (they count as known);
@@ -32,7 +32,7 @@ from protocol.messages import Cell, CellsAck, MapCells, PathRequest
 from protocol.transport import DirectTransport
 from services.core.scenario import FRAMEWORKS, Scenario, Team, scenario_b0
 from services.core.seeker import Seeker
-from services.core.supporter import Supporter
+from services.core.supporter import Supporter, run_accounting
 from sim_vehicles.world import World
 
 SUPPORTER_ID = 0
@@ -208,6 +208,8 @@ def run_simulation(sc: Scenario, framework: str, budget_cells: int | None = None
     res = RunResult(framework, budget, b0, sc.name, trial, results,
                     supporter.cells_sent if supporter else 0, step,
                     list(supporter.trajectory) if supporter else [team.supporter])
+    res.extra.update(run_accounting(policy, exploration, p.n_h, len(seekers), step, res.cells_sent, b0,
+                                    supporter.nav.cases if supporter else None))
     res.extra["link"] = {
         **(transport.link_stats() if hasattr(transport, "link_stats") else {}),
         "cells_resent": supporter.cells_resent if supporter else 0,

@@ -1,5 +1,8 @@
 """The supporter (UAV): its map, where it flies and what it sends (Sections III-C to III-E).
 
+Where to fly: eqs. 7-11 (services.core.exploration); what to send: eqs.
+12-14 (services.core.voi); how much: eq. 15 (services.core.allocation).
+
 Pure state. Each step the caller feeds the supporter's own observation, then
 calls :meth:`Supporter.step` with the seekers' path requests; it returns the
 map-cell messages to send and the supporter then reports the next cell to fly.
@@ -13,7 +16,7 @@ import numpy as np
 
 from protocol.messages import Cell, CellValue, MapCells, PathRequest, SensorPatch
 from services.allocation import allocate_bandwidth
-from services.core.exploration import ExplorationState, select_waypoints
+from services.core.exploration import ExplorationState, select_waypoints, unexplored_waypoints
 from services.core.params import Params
 from services.core.voi import informative_mask, region_of_interest, select_cells, transfer_map, value_of_information
 
@@ -28,6 +31,8 @@ class StepReport:
     step: int
     chi_star_seeker: int | None = None
     mode: str = "default"
+    case: str | None = None
+    """The case of the switch of eq. 11 taken this step (index 1 only): default, keep or new."""
     allocation: dict[int, int] = field(default_factory=dict)
     informative: dict[int, int] = field(default_factory=dict)
 
@@ -180,12 +185,11 @@ class Supporter:
             req = requests.get(sid)
             if req is None:
                 continue
-            # eq. (8): the way-points the supporter has not explored yet
-            chis[sid] = [q for q in req.waypoints if not self.known[q[1], q[0]]]
+            chis[sid] = unexplored_waypoints(req.waypoints, self.known)  # chi^s, eq. (7)
             eps[sid] = req.epsilon
         sid, chi_star = select_waypoints(chis, eps, self.pos, self.params.w1, self.params.w2)
         report.chi_star_seeker = sid
-        self.nav.decide(chi_star, self.pos)
+        report.case = self.nav.decide(chi_star, self.pos, sid)
 
     def _message(self, sid: int, step: int, cells: list[CellValue]) -> MapCells:
         seq = self._seq[sid]
@@ -258,3 +262,28 @@ class Supporter:
     def moved(self, pos: Cell) -> None:
         self.pos = pos
         self.trajectory.append(pos)
+
+
+def paper_cells(policy: str, n_h: int, n_seekers: int, steps: int, cells_sent: int) -> int:
+    """The paper's count of the supporter's data (its Tables 1-2), in cells.
+
+    FI: a full n_h x n_h window to every seeker of R, arrived ones included,
+    at every step 0..steps: n_h² · |R| · (steps + 1) (9996 = 49·3·68 and
+    9114 = 49·3·62 in Tables 1-2). MILP sends each cell once and the paper
+    counts what it sent, so there (and for UI) it is ``cells_sent``.
+    ``cells_sent`` stays what really went on the wire (windows clipped at the
+    map's edge, nothing to arrived seekers).
+    """
+    if policy == "fi":
+        return n_h * n_h * n_seekers * (steps + 1)
+    return cells_sent
+
+
+def run_accounting(policy: str, exploration: str, n_h: int, n_seekers: int, steps: int, cells_sent: int,
+                   b0: int, cases: dict[str, int] | None) -> dict:
+    """result.json's extra fields: the paper's data count beside ours, and the eq. 11 case counts (index 1)."""
+    cells = paper_cells(policy, n_h, n_seekers, steps, cells_sent)
+    out: dict = {"cells_sent_paper": cells, "bits_sent_paper": cells * b0}
+    if exploration == "utility" and policy != "none" and cases is not None:
+        out["exploration"] = {k: int(cases.get(k, 0)) for k in ("default", "keep", "new")}
+    return out

@@ -5,7 +5,7 @@ One invocation measures, on one machine in one process (plus a small worker pool
 * ``frameworks`` — wall time per trial of every framework on each shipped map
   (``run_one`` through the real frames, no wire log, the config's budget);
 * ``step_parts`` — per step, the supporter's parts (VoI maps of eqs. 12-14,
-  the MILP allocation of eq. 15, cell selection, exploration of eqs. 8-11) and
+  the MILP allocation of eq. 15, cell selection, exploration of eqs. 7-11) and
   its whole ``step``, and a seeker's planning (eq. 1 costs + the A* of eq. 4);
 * ``scaling`` — the same per-step times on generated terrains of 32..256 cells
   a side and teams of 1..20 seekers (MILP1, a fixed number of steps each);

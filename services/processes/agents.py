@@ -33,7 +33,7 @@ from protocol.checkpoint import VEHICLE_RESUMED_TEXT, Checkpoint
 from services.core.scenario import FRAMEWORKS, Scenario, Team, scenario_b0
 from services.core.seeker import Seeker
 from services.core.simulator import RunResult, SeekerResult
-from services.core.supporter import Supporter
+from services.core.supporter import Supporter, run_accounting
 
 UAV_LOOKAHEAD = 64
 """Cells of the supporter's upcoming path loaded into the UAV's mission at once."""
@@ -540,7 +540,7 @@ class SupporterService(_Service):
             "agent": SUPPORTER_AGENT, "cells_sent": sup.cells_sent, "trajectory": [list(c) for c in sup.trajectory],
             "wire_bytes": sum(v for k, v in st["wire_bytes_by_key"].items() if k.endswith("/cells")),
             "max_bits_per_period": st["max_bits_per_period"], "budget_refused": st["refused"],
-            "radio": self.radio.stats(), "cells_resent": sup.cells_resent,
+            "radio": self.radio.stats(), "cells_resent": sup.cells_resent, "exploration": dict(sup.nav.cases),
         }
 
 
@@ -746,6 +746,8 @@ class ClockService:
                         spec.trial, seekers, sup["cells_sent"] if sup else 0, steps,
                         [tuple(c) for c in sup["trajectory"]] if sup else [spec.team.supporter])
         res.wire_bytes = sup["wire_bytes"] if sup else 0
+        res.extra.update(run_accounting(spec.policy, spec.exploration, spec.sc.params.n_h, len(spec.seeker_ids), steps,
+                                        res.cells_sent, spec.b0, sup.get("exploration") if sup else None))
         res.extra["max_bits_per_period"] = sup["max_bits_per_period"] if sup else 0
         res.extra["budget_refused"] = sup["budget_refused"] if sup else 0
         link: dict = {}
