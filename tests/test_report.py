@@ -19,7 +19,7 @@ def row(fw, budget, cost, data, trial=0, status="ok", seekers=None, map_name="m"
     return {"map": map_name, "framework": fw, "budget_cells": budget, "trial": trial, "seed": 0, "status": status,
             "error": "RuntimeError: boom" if status == "failed" else None,
             "total_cost": None if status == "failed" else cost, "cells_sent": None if status == "failed" else data,
-            "bits_sent": None if status == "failed" else data * 17, "wire_bytes": 0, "all_reached": status == "ok",
+            "bits_sent": None if status == "failed" else data * 17, "cells_sent_paper": None, "wire_bytes": 0, "all_reached": status == "ok",
             "steps": 10, "wall_s": 0.1, "seeker_costs": [] if status == "failed" else seekers,
             "seeker_reached": [] if status == "failed" else [status == "ok"] * len(seekers), "key": "k"}
 
@@ -130,15 +130,27 @@ def test_paper_ratios_are_the_papers():
     p = report.paper_ratios()
     assert round(p["UI/FI₁ cost"], 2) == 3.35
     assert round(p["MILP₁/FI₁ cost"], 2) == 0.99 and round(p["MILP₀/FI₀ cost"], 2) == 1.06
-    assert round(p["MILP₁/FI₁ data"] * 100, 1) == 10.4 and round(p["MILP₀/FI₀ data"] * 100, 1) == 10.1
+    assert round(p["MILP₁/FI₁ data, paper's count"] * 100, 1) == 10.4
+    assert round(p["MILP₀/FI₀ data, paper's count"] * 100, 1) == 10.1
+    assert p["MILP₁/FI₁ data, as sent"] is None  # the paper reports only its own count
 
 
 def test_ratio_set_from_stats():
     r = report.ratio_set(report.group_stats(sweep_rows()), 27)
     assert r["UI/FI₁ cost"] == pytest.approx(1000 / 450)
-    assert r["MILP₁/FI₁ data"] == pytest.approx(1600 / 11000)
+    assert r["MILP₁/FI₁ data, as sent"] == pytest.approx(1600 / 11000)
+    assert r["MILP₁/FI₁ data, paper's count"] == pytest.approx(1600 / 11000)  # rows without the paper's count
     assert r["MILP₀/FI₀ cost"] == pytest.approx(550 / 500)
     assert report.ratio_set(report.group_stats(sweep_rows()), 60)["MILP₀/FI₀ cost"] is None
+
+
+def test_ratio_set_under_both_accountings():
+    rows = [row("fi1", None, 100, 7000), row("milp1", 27, 100, 1000)]
+    rows[0]["cells_sent_paper"] = 10000
+    rows[1]["cells_sent_paper"] = 1000
+    r = report.ratio_set(report.group_stats(rows), 27)
+    assert r["MILP₁/FI₁ data, as sent"] == pytest.approx(1000 / 7000)
+    assert r["MILP₁/FI₁ data, paper's count"] == pytest.approx(1000 / 10000)
 
 
 # --- observations ----------------------------------------------------------------
@@ -213,7 +225,9 @@ def test_report_markdown_compares_ratios_not_absolute_costs(tmp_path):
     md = report.report_markdown([mr], tmp_path, trials=2, budgets=BUDGETS, elapsed_s=60.0, code="abc")
     assert "compare the ratios" in md and "differ" in md
     assert "| UI/FI₁ cost | 3.35 | 2.22 | 2.22 |" in md
-    assert "| MILP₁/FI₁ data | 10.4% | 14.5% | 14.5% |" in md
+    assert "| MILP₁/FI₁ data, paper's count | 10.4% | 14.5% | 14.5% |" in md
+    assert "| MILP₁/FI₁ data, as sent | – | 14.5% | 14.5% |" in md
+    assert "the accounting the paper used" in md
     assert "![terrain32 trade-off](terrain32/tradeoff.png)" in md
     assert md.count("- **") == 5 and "Table 1 shape" in md
     assert not math.isnan(report.group_stats(rows)[("ui", None)].cost[0])

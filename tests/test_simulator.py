@@ -235,3 +235,28 @@ def test_step_limit_ends_the_run():
 def test_unknown_framework():
     with pytest.raises(ValueError):
         run_simulation(scenario(), "fi2")
+
+
+@pytest.mark.parametrize("fw", list(FRAMEWORKS))
+def test_paper_accounting_beside_what_was_sent(runs, fw):
+    """FI: the paper's count is a full n_h² window to all |R| seekers at every step 0..steps; others: as sent."""
+    r, tr = runs[fw]
+    n_h = scenario().params.n_h
+    extra = r.to_json()
+    if fw.startswith("fi"):
+        assert extra["cells_sent_paper"] == n_h * n_h * len(r.seekers) * (r.steps + 1)
+        assert extra["cells_sent_paper"] >= r.cells_sent  # clipped windows, nothing to arrived seekers
+    else:
+        assert extra["cells_sent_paper"] == r.cells_sent
+    assert extra["bits_sent_paper"] == extra["cells_sent_paper"] * r.b0_bits
+    assert extra["cells_sent"] == sum(len(m.cells) for m in tr.sent)
+
+
+@pytest.mark.parametrize("fw", list(FRAMEWORKS))
+def test_exploration_cases_count_every_index1_step(runs, fw):
+    r, _ = runs[fw]
+    cases = r.to_json().get("exploration")
+    if FRAMEWORKS[fw] in (("fi", "utility"), ("milp", "utility")):
+        assert set(cases) == {"default", "keep", "new"} and sum(cases.values()) == r.steps
+    else:
+        assert cases is None

@@ -23,8 +23,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 LABELS = {"ui": "UI", "fi0": "FI₀", "fi1": "FI₁", "milp0": "MILP₀", "milp1": "MILP₁"}
 BASE_FIELDS = ["map", "framework", "budget_cells", "trial", "seed", "status", "error", "total_cost",
-               "cells_sent", "bits_sent", "wire_bytes", "all_reached", "steps", "wall_s"]
-INT_FIELDS = {"budget_cells", "trial", "seed", "cells_sent", "bits_sent", "wire_bytes", "steps"}
+               "cells_sent", "bits_sent", "wire_bytes", "all_reached", "steps", "wall_s", "cells_sent_paper"]
+INT_FIELDS = {"budget_cells", "trial", "seed", "cells_sent", "bits_sent", "wire_bytes", "steps", "cells_sent_paper"}
 FLOAT_FIELDS = {"total_cost", "wall_s"}
 
 # The paper's Tables 1-2: one run of the Figure 8 team on its 32x32 terrain, B = 27.
@@ -45,6 +45,7 @@ def record_row(rec: Mapping) -> dict:
         "total_cost": res.get("total_cost"), "cells_sent": res.get("cells_sent"),
         "bits_sent": res.get("bits_sent"), "wire_bytes": res.get("wire_bytes"),
         "all_reached": res.get("all_reached"), "steps": res.get("steps"), "wall_s": res.get("wall_s"),
+        "cells_sent_paper": res.get("cells_sent_paper"),
         "seeker_costs": [s["cost"] for s in seekers], "seeker_reached": [s["reached"] for s in seekers],
         "key": rec.get("key"),
     }
@@ -120,6 +121,8 @@ class Stats:
     cost: tuple[float, float]
     data: tuple[float, float]
     seekers: list[tuple[float, float]] = field(default_factory=list)
+    data_paper: tuple[float, float] = (math.nan, math.nan)
+    """Mean data under the paper's count (FI: n_h²·|R|·(steps + 1); MILP: as sent)."""
 
     @property
     def n(self) -> int:
@@ -139,8 +142,15 @@ def group_stats(rows: Iterable[Mapping]) -> dict[tuple[str, int | None], Stats]:
         out[key] = Stats(len(rs), sum(r["status"] == "failed" for r in rs),
                          sum(r["status"] == "unreached" for r in rs),
                          _mean_sd([float(r["total_cost"]) for r in fin]),
-                         _mean_sd([float(r["cells_sent"]) for r in fin]), seekers)
+                         _mean_sd([float(r["cells_sent"]) for r in fin]), seekers,
+                         _mean_sd([float(paper_data(r)) for r in fin]))
     return out
+
+
+def paper_data(row: Mapping) -> float:
+    """A row's data under the paper's count (rows written before it existed: as sent)."""
+    v = row.get("cells_sent_paper")
+    return float(row["cells_sent"] if v is None else v)
 
 
 def _budgets(stats: Mapping, fw: str) -> list[int]:
@@ -301,18 +311,39 @@ def ratio_set(stats: Mapping, budget: int) -> dict[str, float | None]:
         s = _get(stats, fw, b)
         return s.data[0] if s else None
 
+    def dp(fw, b=None):
+        s = _get(stats, fw, b)
+        return s.data_paper[0] if s else None
+
     return {"UI/FI₁ cost": r(c("ui"), c("fi1")), "MILP₁/FI₁ cost": r(c("milp1", budget), c("fi1")),
-            "MILP₁/FI₁ data": r(d("milp1", budget), d("fi1")), "MILP₀/FI₀ cost": r(c("milp0", budget), c("fi0")),
-            "MILP₀/FI₀ data": r(d("milp0", budget), d("fi0"))}
+            paper_count_key(1): r(dp("milp1", budget), dp("fi1")),
+            as_sent_key(1): r(d("milp1", budget), d("fi1")),
+            "MILP₀/FI₀ cost": r(c("milp0", budget), c("fi0")),
+            paper_count_key(0): r(dp("milp0", budget), dp("fi0")),
+            as_sent_key(0): r(d("milp0", budget), d("fi0"))}
+
+
+def paper_count_key(i: int) -> str:
+    """The ratio of MILP_i's data over FI_i's, FI counted as the paper does: a full n_h x n_h window
+    to every seeker, arrived ones included, every step (n_h²·|R|·(steps + 1))."""
+    return f"MILP{'₀₁'[i]}/FI{'₀₁'[i]} data, paper's count"
+
+
+def as_sent_key(i: int) -> str:
+    """The ratio of MILP_i's data over FI_i's as really sent (windows clipped at the edge, none to arrived seekers)."""
+    return f"MILP{'₀₁'[i]}/FI{'₀₁'[i]} data, as sent"
 
 
 def paper_ratios() -> dict[str, float]:
+    """The paper's Tables 1-2 ratios; its data are the paper's count, so "as sent" has no paper value."""
     p = {k: {"cost": v[0], "data": v[1]} for k, v in PAPER.items()}
     return {"UI/FI₁ cost": p["ui"]["cost"] / p["fi1"]["cost"],
             "MILP₁/FI₁ cost": p["milp1"]["cost"] / p["fi1"]["cost"],
-            "MILP₁/FI₁ data": p["milp1"]["data"] / p["fi1"]["data"],
+            paper_count_key(1): p["milp1"]["data"] / p["fi1"]["data"],
+            as_sent_key(1): None,
             "MILP₀/FI₀ cost": p["milp0"]["cost"] / p["fi0"]["cost"],
-            "MILP₀/FI₀ data": p["milp0"]["data"] / p["fi0"]["data"]}
+            paper_count_key(0): p["milp0"]["data"] / p["fi0"]["data"],
+            as_sent_key(0): None}
 
 
 @dataclass
@@ -516,6 +547,13 @@ def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: i
         + (f" With {trials} trials the means are noisy (the paper used 50): read the observations with that in mind."
            if trials < 20 else ""), "",
         "## Ratios against the paper", "", _md_table(head, body), "",
+        "Two accountings of FI's data. *Paper's count*: the paper's Tables 1–2 figures for FI are exactly "
+        "n_h² · |R| · (steps + 1) (9996 = 49·3·68 and 9114 = 49·3·62): a full n_h × n_h window to every seeker, "
+        "arrived ones included, at every step; this is the accounting the paper used, and the one its ratios above "
+        "are in. *As sent*: the cells our FI really sent (`cells_sent` in result.json; windows clipped at the map's "
+        "edge, nothing to a seeker once it arrived), lower than the paper's count, so MILP's share of it is higher. "
+        "MILP's data is the same in both (each cell sent once). result.json carries both (`cells_sent`, "
+        "`cells_sent_paper`); the trade-off figures and the tables use cells as sent.", "",
         "## The paper's observations, tested on our data", "",
     ]
     for o in observations({mr.name: mr.rows for mr in maps}):
