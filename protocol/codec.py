@@ -50,8 +50,10 @@ MSG_ID_STEP = 54003
 MSG_ID_STEP_DONE = 54004
 MSG_ID_CELLS_ACK = 54005
 
-WAYPOINTS_PER_FRAME = 58
+WAYPOINTS_PER_FRAME = 57
 """Length of FLYSEND_PATH_REQUEST's wp_x / wp_y arrays."""
+NO_POSITION = 0xFFFF
+"""FLYSEND_PATH_REQUEST pos_x / pos_y when the request carries no position."""
 CELL_DATA_BYTES = 244
 """Length of FLYSEND_MAP_CELLS's data array."""
 PATCH_VALUES_PER_FRAME = 242
@@ -298,6 +300,11 @@ class Codec:
             (_check_int(f"PathRequest.waypoints[{i}] x", x, 0, 0xFFFF), _check_int(f"PathRequest.waypoints[{i}] y", y, 0, 0xFFFF))
             for i, (x, y) in enumerate(msg.waypoints)
         ]
+        if msg.pos is None:
+            px = py = NO_POSITION
+        else:
+            px = _check_int("PathRequest.pos x", msg.pos[0], 0, NO_POSITION - 1)
+            py = _check_int("PathRequest.pos y", msg.pos[1], 0, NO_POSITION - 1)
         per = WAYPOINTS_PER_FRAME
         parts = max(1, math.ceil(len(wps) / per))
         if parts > MAX_PARTS:
@@ -310,7 +317,7 @@ class Codec:
             ys = [y for _, y in chunk] + pad[len(chunk) :]
             out.append(
                 self.dialect.MAVLink_flysend_path_request_message(
-                    seeker, step, float(eps), gx, gy, part, parts, len(chunk), xs, ys
+                    seeker, step, float(eps), gx, gy, part, parts, len(chunk), px, py, xs, ys
                 )
             )
         return out
@@ -574,12 +581,15 @@ class Decoder:
         wps = tuple(zip(m.wp_x[: m.count], m.wp_y[: m.count]))
         for x, y in wps:
             self._check_cell(x, y)
+        pos = None if (m.pos_x, m.pos_y) == (NO_POSITION, NO_POSITION) else (m.pos_x, m.pos_y)
+        if pos is not None:
+            self._check_cell(*pos)
         stream = (MSG_ID_PATH_REQUEST, sysid, compid, m.seeker)
-        header = (struct.pack("<d", eps), m.goal_x, m.goal_y)
+        header = (struct.pack("<d", eps), m.goal_x, m.goal_y, pos)
         done = self._assemble(stream, (m.step,), m.step, header, m.part, m.part_count, wps)
         if done is None:
             return None
-        return PathRequest(m.seeker, m.step, eps, (m.goal_x, m.goal_y), tuple(w for part in done for w in part))
+        return PathRequest(m.seeker, m.step, eps, (m.goal_x, m.goal_y), tuple(w for part in done for w in part), pos)
 
     def _sensor_patch(self, m: Any, sysid: int, compid: int) -> SensorPatch | None:
         w, h = m.width, m.height

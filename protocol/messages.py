@@ -56,6 +56,10 @@ class PathRequest:
     epsilon: float
     goal: Cell
     waypoints: tuple[Cell, ...]
+    pos: Cell | None = None
+    """The seeker's current cell, the first cell of pi_hat (None: not given). The
+    paper's supporter does not use it; the 'seeker knowledge' extension infers
+    from it the cells the seeker has sensed (docs/decisions.md)."""
 
 
 @dataclass(frozen=True, slots=True)

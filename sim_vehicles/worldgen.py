@@ -1,14 +1,17 @@
 """The committed worlds: seeded terrain (64x64 and its 32x32 downsample) and a 30x30 maze.
 
 ``python -m sim_vehicles.worldgen --out configs/maps`` rewrites the maps
-byte-for-byte from the fixed seeds below; ``--search`` re-runs the seed
-search that picked ``TERRAIN_SEED`` and reports what it finds.
+byte-for-byte from the fixed seeds below. ``TERRAIN_SEED``, ``SLOPE_EXPONENT``
+and ``TRAPS`` were calibrated on the paper's baselines (UI and FI₁ on its
+Figure 8 team) by ``python -m services.experiments.calibrate``.
 
 Terrain: three octaves of Gaussian-filtered uniform noise (blobs) mixed with
 ridged noise (walls along the zero lines of a smooth field), mapped by rank
 so that a fixed share of cells lies above ``PHI_OBS`` (obstacles, 51..100)
-and the rest falls on a cubic curve (a nearly free valley floor rising into
-costly slopes, 0..50). The 32x32 map is the 64x64 one averaged over 2x2 blocks.
+and the rest falls on a power curve (a nearly free valley floor rising into
+costly slopes, 0..50); cup-shaped walls (``TRAPS``) and clearings around the
+default team's cells complete it. The 32x32 map is the 64x64 one averaged over
+2x2 blocks.
 
 Maze: randomized depth-first search on a 10x10 grid of 2x2-cell rooms with
 1-cell walls (room (i, j) is cells 3i..3i+1, 3j..3j+1; the wall lines at 3i+2
@@ -33,9 +36,24 @@ OBSTACLE_SHARE = 0.25
 # Accepted obstacle share on both terrain maps (the 2x2 mean shifts it a little).
 OBSTACLE_SHARE_RANGE = (0.20, 0.30)
 
+RIDGE_WEIGHT = 0.4
+"""Weight of the ridged noise (long walls with gaps) against the blobs."""
+SLOPE_EXPONENT = 6.0
+"""Free cells' occupancy is PHI_OBS * rank**SLOPE_EXPONENT: a cheap valley floor rising into
+costly slopes (larger = cheaper valleys, steeper slopes). Calibrated (see TERRAIN_SEED)."""
+CLEARINGS = True
+"""Keep a free 4x4 clearing (occupancy <= CLEARING_OCC) around every default team start and goal."""
+CLEARING_OCC = 5
 TERRAIN_SEED_BASE = 20240601
-# First seed (counting from 0) that passes terrain_problems(); see find_terrain_seed().
-TERRAIN_SEED = 14
+TERRAIN_SEED = 30
+"""Calibrated on the paper's BASELINES only (UI and FI₁ on the Figure 8 team; never MILP):
+``python -m services.experiments.calibrate`` (docs/decisions.md, "Terrain calibration")."""
+TRAPS: dict[int, tuple[float, int, int]] = {3: (0.75, 20, 18)}
+"""Cup-shaped walls, part of the calibration: seeker k (1-indexed, default team) -> (t, width,
+depth) in 64x64 cells: a wall ``width`` long across its straight start-goal route at fraction
+``t`` of the way, with two arms ``depth`` long towards its start (an open cup facing it)."""
+TRAP_WALL = 1
+"""Half-thickness of a trap wall in 64x64 cells (3 cells thick: it survives the 2x2 mean)."""
 MAZE_SEED = 30
 MAZE_ROOMS = 10
 MAZE_EXTRA_OPENINGS = 12
@@ -79,11 +97,8 @@ DEFAULT_TEAMS = {
     "maze30": MAZE_TEAM_30,
 }
 
-# Lateral edge cost lambda_1 used only by the generator's difficulty proxy.
+# Lateral edge cost lambda_1 of the cost-to-go helper (eq. 1 with lambda_1 = 1).
 _LAMBDA1 = 1.0
-# The uninformed proxy must pay at least this many times the informed cost
-# (the paper's Table I: UI 6637.6 vs FI_1 1979.0, about 3.4x).
-MIN_UNINFORMED_RATIO = 3.0
 # Share of obstacle cells required in each seeker's start-goal bounding box.
 MIN_BOX_OBSTACLES = 0.10
 
@@ -95,8 +110,19 @@ def _standard(a: np.ndarray) -> np.ndarray:
     return (a - a.mean()) / a.std()
 
 
-def terrain(seed: int, size: int = 64, share: float = OBSTACLE_SHARE) -> np.ndarray:
-    """A ``size`` x ``size`` int16 terrain, ``share`` of it above PHI_OBS."""
+def terrain(seed: int, size: int = 64, share: float | None = None, ridge: float | None = None,
+            clear: dict | None = None, slope: float | None = None,
+            traps: dict[int, tuple[float, int, int]] | None = None) -> np.ndarray:
+    """A ``size`` x ``size`` int16 terrain, ``share`` of it above PHI_OBS (before the clearings).
+
+    ``ridge`` is the weight of the ridged noise (walls) against the blobs;
+    ``clear`` (a 1-indexed team on the 64x64 map, default the committed one)
+    keeps a free 4x4 clearing at every start and goal, so that a seed is not
+    rejected only because a team cell landed on an obstacle; ``traps`` (default
+    TRAPS) adds cup-shaped walls on the default team's routes (:func:`draw_traps`).
+    """
+    share = OBSTACLE_SHARE if share is None else share
+    ridge = RIDGE_WEIGHT if ridge is None else ridge
     rng = np.random.default_rng([TERRAIN_SEED_BASE, seed])
     scale = size / 64.0
     blobs = sum(
@@ -105,16 +131,54 @@ def terrain(seed: int, size: int = 64, share: float = OBSTACLE_SHARE) -> np.ndar
     )
     field = ndimage.gaussian_filter(rng.random((size, size)), 5.0 * scale, mode="reflect")
     ridges = -np.abs(_standard(field))
-    f = 0.6 * _standard(blobs) + 0.4 * _standard(ridges)
+    f = (1.0 - ridge) * _standard(blobs) + ridge * _standard(ridges)
     # Rank-based, so the share above PHI_OBS is exact whatever the noise.
     rank = np.empty(f.size)
     rank[np.argsort(f, axis=None, kind="stable")] = np.arange(f.size)
     u = rank.reshape(f.shape) / (f.size - 1)
     cut = 1.0 - share
-    low = PHI_OBS * (u / cut) ** 3
+    low = PHI_OBS * (u / cut) ** (SLOPE_EXPONENT if slope is None else slope)
     high = (PHI_OBS + 1) + (PHI_MAX - PHI_OBS - 1) * (u - cut) / share
-    occ = np.where(u < cut, low, high)
-    return np.clip(np.floor(occ + 0.5), PHI_MIN, PHI_MAX).astype(np.int16)
+    occ = np.clip(np.floor(np.where(u < cut, low, high) + 0.5), PHI_MIN, PHI_MAX).astype(np.int16)
+    if size == 64:
+        draw_traps(occ, TRAPS if traps is None else traps)
+    if CLEARINGS and size == 64:
+        team = team_to_internal(DEFAULT_TEAMS["terrain64"] if clear is None else clear)
+        for s in team["seekers"]:
+            for x, y in (s["start"], s["goal"]):
+                # the 2x2 block of the 32x32 cell and a ring around it, kept at the valley floor's cost
+                x0, y0 = x - x % 2 - 1, y - y % 2 - 1
+                ys, xs = slice(max(0, y0), y0 + 4), slice(max(0, x0), x0 + 4)
+                occ[ys, xs] = np.minimum(occ[ys, xs], CLEARING_OCC)
+    return occ
+
+
+def _wall(occ: np.ndarray, a: np.ndarray, b: np.ndarray, r: int) -> None:
+    n_steps = int(np.ceil(np.hypot(*(b - a)))) + 1
+    h, w = occ.shape
+    for k in range(n_steps + 1):
+        x, y = (int(round(v)) for v in a + (b - a) * k / n_steps)
+        occ[max(0, y - r):min(h, y + r + 1), max(0, x - r):min(w, x + r + 1)] = PHI_MAX
+
+
+def draw_traps(occ: np.ndarray, traps: dict[int, tuple[float, int, int]]) -> None:
+    """Cup-shaped walls across default-team seekers' straight routes on the 64x64 map (in place).
+
+    For seeker k with start S and goal G: a wall ``width`` long through
+    C = S + t (G - S), perpendicular to G - S, and two arms ``depth`` long from
+    its ends back towards S. A seeker planning optimistically through unknown
+    cells walks into the cup; one that knows the map goes round it.
+    """
+    team = team_to_internal(DEFAULT_TEAMS["terrain64"])
+    for k, (t, width, depth) in sorted(traps.items()):
+        s = team["seekers"][k - 1]
+        start, goal = np.array(s["start"], float), np.array(s["goal"], float)
+        d = (goal - start) / np.linalg.norm(goal - start)
+        n = np.array([-d[1], d[0]])
+        c = start + t * (goal - start)
+        a, b = c + n * width / 2, c - n * width / 2
+        for p, q in ((a, b), (a, a - d * depth), (b, b - d * depth)):
+            _wall(occ, p, q, TRAP_WALL)
 
 
 def downsample2(occ: np.ndarray) -> np.ndarray:
@@ -203,31 +267,6 @@ def _cost_to_go(occ: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
     return dijkstra(graph, indices=goal[1] * w + goal[0]).reshape(h, w)
 
 
-def _uninformed_cost(occ: np.ndarray, start: tuple[int, int], goal: tuple[int, int], sense: int = 3) -> float:
-    """A seeker with no support: senses ``sense`` x ``sense`` cells, plans with unknown = PHI_OBS."""
-    h, w = occ.shape
-    known = np.full(occ.shape, float(PHI_OBS))
-    r = sense // 2
-    x, y = start
-    total = 0.0
-    for _ in range(20 * h * w):
-        if (x, y) == goal:
-            return total
-        window = np.s_[max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1]
-        known[window] = occ[window]
-        togo = _cost_to_go(known, goal)
-        best = None
-        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            nx, ny = x + dx, y + dy
-            if 0 <= nx < w and 0 <= ny < h and occ[ny, nx] <= PHI_OBS:
-                value = occ[ny, nx] + _LAMBDA1 + togo[ny, nx]
-                if best is None or value < best[0]:
-                    best = (value, nx, ny)
-        x, y = best[1], best[2]
-        total += occ[y, x] + _LAMBDA1
-    return float("inf")
-
-
 def team_problems(occ: np.ndarray, team_1indexed: dict) -> list[str]:
     """Why ``team_1indexed`` does not fit ``occ`` (empty when every seeker can reach its goal)."""
     team = team_to_internal(team_1indexed)
@@ -243,8 +282,14 @@ def team_problems(occ: np.ndarray, team_1indexed: dict) -> list[str]:
     return out
 
 
-def terrain_problems(seed: int, with_proxy: bool = True) -> list[str]:
-    """Why terrain ``seed`` is unfit for the committed maps (empty when it is fit)."""
+def terrain_problems(seed: int) -> list[str]:
+    """Why terrain ``seed`` is structurally unfit for the committed maps (empty when it is fit).
+
+    Obstacle share, every default team seeker able to reach its goal, obstacles
+    between the paper team's starts and goals. Whether the baselines match the
+    paper's is the calibration's business (services.experiments.calibrate): this
+    package runs no framework.
+    """
     t64 = terrain(seed)
     t32 = downsample2(t64)
     out = []
@@ -261,23 +306,7 @@ def terrain_problems(seed: int, with_proxy: bool = True) -> list[str]:
         box = t32[min(sy, gy) : max(sy, gy) + 1, min(sx, gx) : max(sx, gx) + 1]
         if np.mean(box > PHI_OBS) < MIN_BOX_OBSTACLES:
             out.append(f"seeker {i}: too few obstacles between start and goal")
-    if out or not with_proxy:
-        return out
-    informed = uninformed = 0.0
-    for s in team["seekers"]:
-        informed += _cost_to_go(t32, s["goal"])[s["start"][1], s["start"][0]]
-        uninformed += _uninformed_cost(t32, s["start"], s["goal"])
-    if uninformed < MIN_UNINFORMED_RATIO * informed:
-        out.append(f"uninformed/informed cost {uninformed / informed:.2f} < {MIN_UNINFORMED_RATIO}")
     return out
-
-
-def find_terrain_seed(limit: int = 1000) -> int:
-    """The first seed from 0 whose terrain passes :func:`terrain_problems`."""
-    for seed in range(limit):
-        if not terrain_problems(seed, with_proxy=False) and not terrain_problems(seed):
-            return seed
-    raise RuntimeError(f"no fit terrain seed below {limit}")
 
 
 # --- output -----------------------------------------------------------------
@@ -303,12 +332,7 @@ def write_worlds(out_dir: str | Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_vehicles.worldgen", description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="configs/maps", help="directory for the YAML + PGM maps")
-    parser.add_argument("--search", action="store_true", help="re-run the terrain seed search and report it")
     args = parser.parse_args(argv)
-    if args.search:
-        seed = find_terrain_seed()
-        note = "" if seed == TERRAIN_SEED else f" (TERRAIN_SEED is {TERRAIN_SEED}: update it)"
-        print(f"first fit terrain seed: {seed}{note}")
     for path in write_worlds(args.out):
         print(path)
     return 0

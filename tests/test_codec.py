@@ -190,7 +190,7 @@ cell = st.tuples(coord, coord)
 eps = st.floats(0.0, 1.0)
 
 path_requests = st.builds(
-    PathRequest, u8, u32, eps, cell, st.lists(cell, max_size=200).map(tuple)
+    PathRequest, u8, u32, eps, cell, st.lists(cell, max_size=200).map(tuple), st.none() | cell
 )
 map_cells = st.builds(
     lambda s, t, cells, seq: MapCells(s, t, 17, tuple(cells), seq),
@@ -361,7 +361,7 @@ def test_map_cells_header_restores_trimmed_zeros():
         (PathRequest(1, 1, 1.5, (0, 0), ()), "epsilon"),
         (PathRequest(256, 1, 0.5, (0, 0), ()), "seeker"),
         (PathRequest(1, 1, 0.5, (0, 70000), ()), "goal y"),
-        (PathRequest(1, 1, 0.5, (0, 0), ((0, 0),) * (58 * 255 + 1)), "waypoints"),
+        (PathRequest(1, 1, 0.5, (0, 0), ((0, 0),) * (WAYPOINTS_PER_FRAME * 255 + 1)), "waypoints"),
         (MapCells(1, 1, 19, ((1, 1, 1),)), "b0"),
         (MapCells(1, 1, 17, ((101, 1, 1),)), "occupancy"),
         (MapCells(1, 1, 17, ((1, 32, 1),)), "x=32"),
@@ -425,13 +425,15 @@ def bad_frames(enc):
     unknown[7:10] = (60999).to_bytes(3, "little")
     flags = bytearray(good)
     flags[2] = 0x02
-    zero8 = [0] * 58
-    nan_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, float("nan"), 1, 1, 0, 1, 0, zero8, zero8))
-    big_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, 1.25, 1, 1, 0, 1, 0, zero8, zero8))
-    neg_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, -0.01, 1, 1, 0, 1, 0, zero8, zero8))
+    zero8 = [0] * 57
+    nopos = (0xFFFF, 0xFFFF)
+    nan_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, float("nan"), 1, 1, 0, 1, 0, *nopos, zero8, zero8))
+    big_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, 1.25, 1, 1, 0, 1, 0, *nopos, zero8, zero8))
+    neg_eps = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, -0.01, 1, 1, 0, 1, 0, *nopos, zero8, zero8))
     far_cell = Codec(flysend, 5, 1, cell_codec=CC17).encode(MapCells(1, 50, 17, ((0, 25, 3),), seq=1))[0]
     far_goal = enc.encode(PathRequest(1, 50, 0.5, (20, 0), ()))[0]
     far_wp = enc.encode(PathRequest(1, 50, 0.5, (0, 0), ((3, 21),)))[0]
+    far_pos = enc.encode(PathRequest(1, 50, 0.5, (0, 0), ((3, 2),), (4, 20)))[0]
     far_patch = enc.encode(SensorPatch(1, 50, 10, 10, 11, 2, (0,) * 22))[0]
     bad_part = raw(enc, d.MAVLink_flysend_step_done_message(1, 1, 7))
     part_ge = raw(enc, d.MAVLink_flysend_map_cells_message(1, 50, 3, 17, 0, 2, 2, [0] * 244))
@@ -444,7 +446,7 @@ def bad_frames(enc):
     patch_occ = raw(enc, d.MAVLink_flysend_sensor_patch_message(1, 50, 0, 0, 1, 1, 0, 1, [101] + [0] * 241))
     patch_parts = raw(enc, d.MAVLink_flysend_sensor_patch_message(1, 50, 0, 0, 16, 16, 0, 1, [0] * 242))
     patch_empty = raw(enc, d.MAVLink_flysend_sensor_patch_message(1, 50, 0, 0, 0, 3, 0, 1, [0] * 242))
-    wp_count = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, 0.5, 1, 1, 0, 1, 60, zero8, zero8))
+    wp_count = raw(enc, d.MAVLink_flysend_path_request_message(1, 50, 0.5, 1, 1, 0, 1, 60, *nopos, zero8, zero8))
     v1 = bytes([0xFE, 2, 0, 1, 1, 0, 9, 9, 0, 0])
     return [
         ("truncated", good[:-1]),
@@ -460,6 +462,7 @@ def bad_frames(enc):
         ("cell_out_of_map", far_cell),
         ("cell_out_of_map", far_goal),
         ("cell_out_of_map", far_wp),
+        ("cell_out_of_map", far_pos),
         ("cell_out_of_map", far_patch),
         ("bad_enum", bad_part),
         ("bad_part", part_ge),

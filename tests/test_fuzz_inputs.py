@@ -322,8 +322,8 @@ class HostileBus(MemoryBus):
             bytes(d.MAVLink_flysend_step_message(3, 77).pack(mav)),               # bad_enum
             bytes(d.MAVLink_flysend_step_done_message(1, 3, 99).pack(mav)),       # bad_enum
             bytes(d.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mav, force_mavlink1=True)),  # mavlink1
-            bytes(d.MAVLink_flysend_path_request_message(1, 0, math.nan, 1, 1, 0, 1, 0, [0] * 58, [0] * 58).pack(mav)),
-            bytes(d.MAVLink_flysend_path_request_message(1, 0, 0.5, w + 3, 1, 0, 1, 0, [0] * 58, [0] * 58).pack(mav)),
+            bytes(d.MAVLink_flysend_path_request_message(1, 0, math.nan, 1, 1, 0, 1, 0, 0xFFFF, 0xFFFF, [0] * 57, [0] * 57).pack(mav)),
+            bytes(d.MAVLink_flysend_path_request_message(1, 0, 0.5, w + 3, 1, 0, 1, 0, 0xFFFF, 0xFFFF, [0] * 57, [0] * 57).pack(mav)),
             bytes(d.MAVLink_flysend_sensor_patch_message(1, 0, 0, 0, 0, 3, 0, 1, [0] * 242).pack(mav)),  # bad_patch
             bytes(d.MAVLink_flysend_map_cells_message(1, 0, 0, (cc.b0 + 1) % 256, 0, 0, 1, [0] * 244).pack(mav)),
             bytes(d.MAVLink_flysend_map_cells_message(1, 0, 0, cc.b0, 255, 0, 1, [0] * 244).pack(mav)),  # bad_count

@@ -76,7 +76,7 @@ def test_initial_plan_is_straight_through_unknown():
     assert plan.epsilon == 1.0  # nothing known yet, not even its own cell
     assert plan.waypoints == [(3, 2), (6, 2)]  # m = 3, l = 6
     req = s.request(4)
-    assert req == PathRequest(1, 4, 1.0, (6, 2), ((3, 2), (6, 2)))
+    assert req == PathRequest(1, 4, 1.0, (6, 2), ((3, 2), (6, 2)), (0, 2))  # with its position, the first cell of pi_hat
 
 
 def test_received_cells_count_as_known_and_leave_rho():

@@ -123,10 +123,29 @@ def test_paper_team_paths_are_not_trivial(maps):
         assert np.mean(box > PHI_OBS) >= 0.10
 
 
-def test_seed_search_is_deterministic_and_picks_the_committed_seed():
+def test_committed_seed_is_structurally_fit_and_deterministic():
     assert worldgen.terrain_problems(worldgen.TERRAIN_SEED) == []
-    assert worldgen.find_terrain_seed() == worldgen.TERRAIN_SEED
     np.testing.assert_array_equal(worldgen.terrain(worldgen.TERRAIN_SEED), worldgen.terrain(worldgen.TERRAIN_SEED))
+
+
+def test_traps_are_cups_across_the_route_and_keep_every_goal_reachable():
+    """The calibration's trap: a wall across seeker 3's straight route with two arms towards its start."""
+    plain = worldgen.terrain(worldgen.TERRAIN_SEED, traps={})
+    trapped = worldgen.terrain(worldgen.TERRAIN_SEED)
+    added = (trapped == 100) & (plain != 100)
+    assert added.any()
+    team = team_to_internal(worldgen.DEFAULT_TEAMS["terrain64"])
+    (t, width, depth), = worldgen.TRAPS.values()
+    s = team["seekers"][2]
+    start, goal = np.array(s["start"], float), np.array(s["goal"], float)
+    c = start + t * (goal - start)
+    ys, xs = np.nonzero(added)
+    # every added wall cell lies within the cup's reach of its centre
+    assert np.all(np.hypot(xs - c[0], ys - c[1]) <= np.hypot(width / 2, depth) + 2)
+    for name, occ in (("terrain64", trapped), ("terrain32", worldgen.downsample2(trapped))):
+        assert worldgen.team_problems(occ, worldgen.DEFAULT_TEAMS[name]) == []
+        for q in team_to_internal(worldgen.DEFAULT_TEAMS[name])["seekers"]:
+            assert q["goal"] in bfs_reachable(occ, q["start"])
 
 
 def test_maze_is_binary_connected_with_wide_corridors_and_thin_walls(maps):
@@ -160,16 +179,6 @@ def test_maze_has_loops(maps):
             if j + 1 < rooms and occ[3 * j + 2, 3 * i] == 0:
                 openings += 1
     assert openings > rooms * rooms - 1  # a spanning tree has exactly rooms^2 - 1
-
-
-def test_uninformed_proxy_pays_more_than_informed(maps):
-    occ = maps["terrain32"].occ
-    informed = uninformed = 0.0
-    for s in team_to_internal(worldgen.PAPER_TEAM_32)["seekers"]:
-        ctg = worldgen._cost_to_go(occ, s["goal"])
-        informed += ctg[s["start"][1], s["start"][0]]
-        uninformed += worldgen._uninformed_cost(occ, s["start"], s["goal"])
-    assert uninformed >= worldgen.MIN_UNINFORMED_RATIO * informed
 
 
 def test_cost_to_go_matches_hand_checked_grid():

@@ -53,10 +53,12 @@
       <field type="uint16_t" name="goal_y">Goal cell y (0-indexed).</field>
       <field type="uint8_t" name="part">Index of this part, 0 .. part_count - 1.</field>
       <field type="uint8_t" name="part_count">Number of parts of the request (at least 1).</field>
-      <field type="uint8_t" name="count">Number of way-points in this part (at most 58).</field>
+      <field type="uint8_t" name="count">Number of way-points in this part (at most 57).</field>
       <extensions/>
-      <field type="uint16_t[58]" name="wp_x">Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used.</field>
-      <field type="uint16_t[58]" name="wp_y">Way-point y (0-indexed); the first COUNT entries are used.</field>
+      <field type="uint16_t" name="pos_x">The seeker's current cell x (0-indexed), the first cell of its estimated path pi_hat; 65535 = not given.</field>
+      <field type="uint16_t" name="pos_y">The seeker's current cell y (0-indexed); 65535 = not given.</field>
+      <field type="uint16_t[57]" name="wp_x">Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used.</field>
+      <field type="uint16_t[57]" name="wp_y">Way-point y (0-indexed); the first COUNT entries are used.</field>
     </message>
     <message id="54001" name="FLYSEND_MAP_CELLS">
       <description>Map cells (o, x, y) from the supporter to one seeker, each packed into exactly b0 bits, MSB first. A message that does not fit one payload is split over PART_COUNT frames that share SEEKER, STEP and SEQ; its cells are the parts' cells in part order.</description>

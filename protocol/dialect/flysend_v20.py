@@ -6574,22 +6574,22 @@ class MAVLink_flysend_path_request_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_FLYSEND_PATH_REQUEST
     msgname = "FLYSEND_PATH_REQUEST"
-    fieldnames = ["seeker", "step", "epsilon", "goal_x", "goal_y", "part", "part_count", "count", "wp_x", "wp_y"]
-    ordered_fieldnames = ["epsilon", "step", "goal_x", "goal_y", "seeker", "part", "part_count", "count", "wp_x", "wp_y"]
-    fieldtypes = ["uint8_t", "uint32_t", "double", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint16_t"]
+    fieldnames = ["seeker", "step", "epsilon", "goal_x", "goal_y", "part", "part_count", "count", "pos_x", "pos_y", "wp_x", "wp_y"]
+    ordered_fieldnames = ["epsilon", "step", "goal_x", "goal_y", "seeker", "part", "part_count", "count", "pos_x", "pos_y", "wp_x", "wp_y"]
+    fieldtypes = ["uint8_t", "uint32_t", "double", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint16_t", "uint16_t", "uint16_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {}
     fieldunits_by_name: Dict[str, str] = {}
-    native_format = bytearray(b"<dIHHBBBBHH")
-    orders = [4, 1, 0, 2, 3, 5, 6, 7, 8, 9]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 58, 58]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 58, 58]
+    native_format = bytearray(b"<dIHHBBBBHHHH")
+    orders = [4, 1, 0, 2, 3, 5, 6, 7, 8, 9, 10, 11]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 57, 57]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 57, 57]
     crc_extra = 95
-    unpacker = struct.Struct("<dIHHBBBB58H58H")
+    unpacker = struct.Struct("<dIHHBBBBHH57H57H")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, seeker: int, step: int, epsilon: float, goal_x: int, goal_y: int, part: int, part_count: int, count: int, wp_x: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wp_y: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)):
+    def __init__(self, seeker: int, step: int, epsilon: float, goal_x: int, goal_y: int, part: int, part_count: int, count: int, pos_x: int = 0, pos_y: int = 0, wp_x: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wp_y: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)):
         MAVLink_message.__init__(self, MAVLink_flysend_path_request_message.id, MAVLink_flysend_path_request_message.msgname)
         self._fieldnames = MAVLink_flysend_path_request_message.fieldnames
         self._instance_field = MAVLink_flysend_path_request_message.instance_field
@@ -6602,11 +6602,13 @@ class MAVLink_flysend_path_request_message(MAVLink_message):
         self.part = part
         self.part_count = part_count
         self.count = count
+        self.pos_x = pos_x
+        self.pos_y = pos_y
         self.wp_x = wp_x
         self.wp_y = wp_y
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.epsilon, self.step, self.goal_x, self.goal_y, self.seeker, self.part, self.part_count, self.count, self.wp_x[0], self.wp_x[1], self.wp_x[2], self.wp_x[3], self.wp_x[4], self.wp_x[5], self.wp_x[6], self.wp_x[7], self.wp_x[8], self.wp_x[9], self.wp_x[10], self.wp_x[11], self.wp_x[12], self.wp_x[13], self.wp_x[14], self.wp_x[15], self.wp_x[16], self.wp_x[17], self.wp_x[18], self.wp_x[19], self.wp_x[20], self.wp_x[21], self.wp_x[22], self.wp_x[23], self.wp_x[24], self.wp_x[25], self.wp_x[26], self.wp_x[27], self.wp_x[28], self.wp_x[29], self.wp_x[30], self.wp_x[31], self.wp_x[32], self.wp_x[33], self.wp_x[34], self.wp_x[35], self.wp_x[36], self.wp_x[37], self.wp_x[38], self.wp_x[39], self.wp_x[40], self.wp_x[41], self.wp_x[42], self.wp_x[43], self.wp_x[44], self.wp_x[45], self.wp_x[46], self.wp_x[47], self.wp_x[48], self.wp_x[49], self.wp_x[50], self.wp_x[51], self.wp_x[52], self.wp_x[53], self.wp_x[54], self.wp_x[55], self.wp_x[56], self.wp_x[57], self.wp_y[0], self.wp_y[1], self.wp_y[2], self.wp_y[3], self.wp_y[4], self.wp_y[5], self.wp_y[6], self.wp_y[7], self.wp_y[8], self.wp_y[9], self.wp_y[10], self.wp_y[11], self.wp_y[12], self.wp_y[13], self.wp_y[14], self.wp_y[15], self.wp_y[16], self.wp_y[17], self.wp_y[18], self.wp_y[19], self.wp_y[20], self.wp_y[21], self.wp_y[22], self.wp_y[23], self.wp_y[24], self.wp_y[25], self.wp_y[26], self.wp_y[27], self.wp_y[28], self.wp_y[29], self.wp_y[30], self.wp_y[31], self.wp_y[32], self.wp_y[33], self.wp_y[34], self.wp_y[35], self.wp_y[36], self.wp_y[37], self.wp_y[38], self.wp_y[39], self.wp_y[40], self.wp_y[41], self.wp_y[42], self.wp_y[43], self.wp_y[44], self.wp_y[45], self.wp_y[46], self.wp_y[47], self.wp_y[48], self.wp_y[49], self.wp_y[50], self.wp_y[51], self.wp_y[52], self.wp_y[53], self.wp_y[54], self.wp_y[55], self.wp_y[56], self.wp_y[57]), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.epsilon, self.step, self.goal_x, self.goal_y, self.seeker, self.part, self.part_count, self.count, self.pos_x, self.pos_y, self.wp_x[0], self.wp_x[1], self.wp_x[2], self.wp_x[3], self.wp_x[4], self.wp_x[5], self.wp_x[6], self.wp_x[7], self.wp_x[8], self.wp_x[9], self.wp_x[10], self.wp_x[11], self.wp_x[12], self.wp_x[13], self.wp_x[14], self.wp_x[15], self.wp_x[16], self.wp_x[17], self.wp_x[18], self.wp_x[19], self.wp_x[20], self.wp_x[21], self.wp_x[22], self.wp_x[23], self.wp_x[24], self.wp_x[25], self.wp_x[26], self.wp_x[27], self.wp_x[28], self.wp_x[29], self.wp_x[30], self.wp_x[31], self.wp_x[32], self.wp_x[33], self.wp_x[34], self.wp_x[35], self.wp_x[36], self.wp_x[37], self.wp_x[38], self.wp_x[39], self.wp_x[40], self.wp_x[41], self.wp_x[42], self.wp_x[43], self.wp_x[44], self.wp_x[45], self.wp_x[46], self.wp_x[47], self.wp_x[48], self.wp_x[49], self.wp_x[50], self.wp_x[51], self.wp_x[52], self.wp_x[53], self.wp_x[54], self.wp_x[55], self.wp_x[56], self.wp_y[0], self.wp_y[1], self.wp_y[2], self.wp_y[3], self.wp_y[4], self.wp_y[5], self.wp_y[6], self.wp_y[7], self.wp_y[8], self.wp_y[9], self.wp_y[10], self.wp_y[11], self.wp_y[12], self.wp_y[13], self.wp_y[14], self.wp_y[15], self.wp_y[16], self.wp_y[17], self.wp_y[18], self.wp_y[19], self.wp_y[20], self.wp_y[21], self.wp_y[22], self.wp_y[23], self.wp_y[24], self.wp_y[25], self.wp_y[26], self.wp_y[27], self.wp_y[28], self.wp_y[29], self.wp_y[30], self.wp_y[31], self.wp_y[32], self.wp_y[33], self.wp_y[34], self.wp_y[35], self.wp_y[36], self.wp_y[37], self.wp_y[38], self.wp_y[39], self.wp_y[40], self.wp_y[41], self.wp_y[42], self.wp_y[43], self.wp_y[44], self.wp_y[45], self.wp_y[46], self.wp_y[47], self.wp_y[48], self.wp_y[49], self.wp_y[50], self.wp_y[51], self.wp_y[52], self.wp_y[53], self.wp_y[54], self.wp_y[55], self.wp_y[56]), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17520,7 +17522,7 @@ class MAVLink(object):
         m._header = MAVLink_header(msgId, incompat_flags, compat_flags, mlen, seq, srcSystem, srcComponent)
         return m
 
-    def flysend_path_request_encode(self, seeker: int, step: int, epsilon: float, goal_x: int, goal_y: int, part: int, part_count: int, count: int, wp_x: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wp_y: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)) -> MAVLink_flysend_path_request_message:
+    def flysend_path_request_encode(self, seeker: int, step: int, epsilon: float, goal_x: int, goal_y: int, part: int, part_count: int, count: int, pos_x: int = 0, pos_y: int = 0, wp_x: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wp_y: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)) -> MAVLink_flysend_path_request_message:
         """
         A seeker's path data rho(pi_hat, m) (paper eq. 5) and path-uncertainty
         fraction epsilon (eq. 6), sent to the supporter. A request
@@ -17534,14 +17536,16 @@ class MAVLink(object):
         goal_y                    : Goal cell y (0-indexed). (type:uint16_t)
         part                      : Index of this part, 0 .. part_count - 1. (type:uint8_t)
         part_count                : Number of parts of the request (at least 1). (type:uint8_t)
-        count                     : Number of way-points in this part (at most 58). (type:uint8_t)
+        count                     : Number of way-points in this part (at most 57). (type:uint8_t)
+        pos_x                     : The seeker's current cell x (0-indexed), the first cell of its estimated path pi_hat; 65535 = not given. (type:uint16_t)
+        pos_y                     : The seeker's current cell y (0-indexed); 65535 = not given. (type:uint16_t)
         wp_x                      : Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used. (type:uint16_t)
         wp_y                      : Way-point y (0-indexed); the first COUNT entries are used. (type:uint16_t)
 
         """
-        return MAVLink_flysend_path_request_message(seeker, step, epsilon, goal_x, goal_y, part, part_count, count, wp_x, wp_y)
+        return MAVLink_flysend_path_request_message(seeker, step, epsilon, goal_x, goal_y, part, part_count, count, pos_x, pos_y, wp_x, wp_y)
 
-    def flysend_path_request_send(self, seeker: int, step: int, epsilon: float, goal_x: int, goal_y: int, part: int, part_count: int, count: int, wp_x: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wp_y: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), force_mavlink1: bool = False) -> None:
+    def flysend_path_request_send(self, seeker: int, step: int, epsilon: float, goal_x: int, goal_y: int, part: int, part_count: int, count: int, pos_x: int = 0, pos_y: int = 0, wp_x: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), wp_y: Sequence[int] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), force_mavlink1: bool = False) -> None:
         """
         A seeker's path data rho(pi_hat, m) (paper eq. 5) and path-uncertainty
         fraction epsilon (eq. 6), sent to the supporter. A request
@@ -17555,12 +17559,14 @@ class MAVLink(object):
         goal_y                    : Goal cell y (0-indexed). (type:uint16_t)
         part                      : Index of this part, 0 .. part_count - 1. (type:uint8_t)
         part_count                : Number of parts of the request (at least 1). (type:uint8_t)
-        count                     : Number of way-points in this part (at most 58). (type:uint8_t)
+        count                     : Number of way-points in this part (at most 57). (type:uint8_t)
+        pos_x                     : The seeker's current cell x (0-indexed), the first cell of its estimated path pi_hat; 65535 = not given. (type:uint16_t)
+        pos_y                     : The seeker's current cell y (0-indexed); 65535 = not given. (type:uint16_t)
         wp_x                      : Way-point x (0-indexed), ordered from the seeker towards its goal; the first COUNT entries are used. (type:uint16_t)
         wp_y                      : Way-point y (0-indexed); the first COUNT entries are used. (type:uint16_t)
 
         """
-        self.send(self.flysend_path_request_encode(seeker, step, epsilon, goal_x, goal_y, part, part_count, count, wp_x, wp_y), force_mavlink1=force_mavlink1)
+        self.send(self.flysend_path_request_encode(seeker, step, epsilon, goal_x, goal_y, part, part_count, count, pos_x, pos_y, wp_x, wp_y), force_mavlink1=force_mavlink1)
 
     def flysend_map_cells_encode(self, seeker: int, step: int, seq: int, b0: int, count: int, part: int, part_count: int, data: Sequence[int]) -> MAVLink_flysend_map_cells_message:
         """

@@ -48,10 +48,12 @@ def write_outputs(res: SweepResult, sc, *, quiet: bool = False) -> dict[str, Pat
     return files
 
 
-def _sweep_one(config: str, out: Path, args: argparse.Namespace, frameworks, budgets) -> tuple[SweepResult, object]:
+def _sweep_one(config: str, out: Path, args: argparse.Namespace, frameworks, budgets, *,
+               profile: str | None = None) -> tuple[SweepResult, object]:
+    from services.commands.scenario_args import apply_profile
     from services.runtime.config import load_config
 
-    sc = load_config(config)
+    sc = apply_profile(load_config(config), profile if profile is not None else getattr(args, "profile", None))
     res = run_sweep(sc, out, frameworks=frameworks, budgets=budgets, trials=args.trials, seed=args.seed,
                     jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                     table_budget=args.table_budget, progress=not args.no_progress)
@@ -130,6 +132,9 @@ def register(sub) -> None:
     p.add_argument("--frameworks", default=DEFAULT_FRAMEWORKS,
                    help="comma-separated: ui, fi0, fi1, milp0, milp1 (default: %(default)s)")
     p.add_argument("--out", required=True, help="output directory (finished runs are kept in OUT/runs)")
+    from services.commands.scenario_args import add_profile_arg
+
+    add_profile_arg(p)
     _common(p, 50)
     p.set_defaults(func=cmd_sweep)
 

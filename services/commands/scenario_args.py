@@ -48,6 +48,7 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
     p.add_argument("--trial", type=nonneg_int, help="the K-th seeded random team instead of the config's team")
     p.add_argument("--seed", type=nonneg_int, help="base seed of the random teams (default: the config's)")
     p.add_argument("--map", help="a ROS map_server YAML to use instead of the config's map")
+    add_profile_arg(p)
     f = p.add_argument_group("faulty links", "seeded radio faults on every link (default: the config's links:, "
                              "else perfect links as the paper assumes)")
     f.add_argument("--link-loss", type=probability, metavar="P", help="probability a frame is lost")
@@ -58,9 +59,25 @@ def add_scenario_args(p: argparse.ArgumentParser, *, framework: bool = True) -> 
     f.add_argument("--link-seed", type=nonneg_int, metavar="S", help="seed of the link faults")
 
 
+def add_profile_arg(p: argparse.ArgumentParser) -> None:
+    from services.core.params import PROFILES
+
+    p.add_argument("--profile", choices=sorted(PROFILES), default="paper",
+                   help="paper: the config's parameters (the paper's by default); beyond: plus every extension "
+                        "beyond the paper that measured better (docs/decisions.md) (default: %(default)s)")
+
+
+def apply_profile(sc: Scenario, profile: str | None) -> Scenario:
+    """``sc`` with its params under ``profile`` (None or paper: unchanged)."""
+    if profile and profile != "paper":
+        sc.params = sc.params.with_profile(profile)
+    return sc
+
+
 def resolve_scenario(args: argparse.Namespace) -> tuple[Scenario, object, int]:
     """(scenario, team, budget_cells) from the shared arguments."""
-    sc = load_config(args.config, args.map, validate_team=args.trial is None)
+    sc = apply_profile(load_config(args.config, args.map, validate_team=args.trial is None),
+                       getattr(args, "profile", None))
     b0 = scenario_b0(sc)
     if args.budget_bits is not None:
         budget = args.budget_bits // b0

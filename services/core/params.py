@@ -14,6 +14,13 @@ from protocol.errors import ConfigError
 
 ROI_ORDERS = ("increasing", "decreasing")
 
+PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # Every extension that measured better (docs/decisions.md, "Beyond the paper"; report.md's profile section).
+    "beyond": {"seeker_knowledge": True, "roi_weight_order": "decreasing"},
+}
+"""``--profile``: parameter overrides on top of a config's params."""
+
 
 @dataclass(frozen=True)
 class Params:
@@ -60,6 +67,22 @@ class Params:
     silence_steps: int = 3
     """Steps without any message from the supporter after which a seeker deems it
     silent (it carries on uninformed, and says so in its report)."""
+    # --- beyond the paper (off by default: the paper's behaviour; --profile beyond turns on what measured better) ---
+    seeker_knowledge: bool = False
+    """What the seeker already knows: the supporter counts the n_s x n_s window around
+    every position a seeker reported in its path requests as held by it (T^s_p = o_p,
+    so VoI 0), as it counts the cells it sent."""
+    plan_band: int | None = None
+    """Cells that cannot change the seeker's plan: only cells within this Chebyshev
+    distance of the seeker's reported path (position, way-points, goal) are informative
+    (D^s); None = every explored cell, the paper's."""
+
+    def with_profile(self, profile: str) -> "Params":
+        """These parameters under a profile: ``paper`` as they are (the defaults are the paper's),
+        ``beyond`` with every extension that measured better (PROFILES, docs/decisions.md)."""
+        if profile not in PROFILES:
+            raise ConfigError(f"profile: must be one of {', '.join(PROFILES)} (got {profile!r})")
+        return replace(self, **PROFILES[profile]).validate()
 
     def validate(self) -> "Params":
         def bad(name: str, why: str) -> ConfigError:
@@ -106,6 +129,11 @@ class Params:
             raise bad("sigma", "must be > 0")
         if self.roi_weight_order not in ROI_ORDERS:
             raise bad("roi_weight_order", f"must be one of {', '.join(ROI_ORDERS)}")
+        if not isinstance(self.seeker_knowledge, bool):
+            raise bad("seeker_knowledge", "must be true or false")
+        if self.plan_band is not None and (not isinstance(self.plan_band, int) or isinstance(self.plan_band, bool)
+                                           or self.plan_band < 0):
+            raise bad("plan_band", "must be an integer >= 0 (cells) or omitted")
         if self.b0_bits is not None and (not isinstance(self.b0_bits, int) or self.b0_bits < 1):
             raise bad("b0_bits", "must be a positive integer or omitted")
         return self

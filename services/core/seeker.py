@@ -204,7 +204,7 @@ class Seeker:
 
     def request(self, step: int) -> PathRequest:
         plan = self.plan()
-        return PathRequest(self.sid, step, plan.epsilon, self.goal, tuple(plan.waypoints))
+        return PathRequest(self.sid, step, plan.epsilon, self.goal, tuple(plan.waypoints), self.pos)
 
     def next_cell(self) -> Cell | None:
         """The next cell along the (re)planned path, or None when stuck or arrived."""

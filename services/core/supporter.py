@@ -68,6 +68,9 @@ class Supporter:
     _expired: dict[int, dict[int, list[Cell]]] = field(init=False, repr=False)
     _pending: dict[int, np.ndarray] = field(init=False, repr=False)
     _returned: dict[int, np.ndarray] = field(init=False, repr=False)
+    _seeker_has: dict[int, np.ndarray] = field(init=False, repr=False)
+    """Beyond the paper (params.seeker_knowledge): the cells each seeker has sensed itself, inferred
+    from the positions in its path requests (the n_s x n_s window around every reported position)."""
 
     def __post_init__(self) -> None:
         if self.exploration not in EXPLORATIONS:
@@ -88,6 +91,7 @@ class Supporter:
         self._expired = {sid: {} for sid in self.seeker_ids}
         self._pending = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
         self._returned = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
+        self._seeker_has = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
         self.trajectory = [self.start]
         self.nav = ExplorationState(w, h, self.params.n_h, self.params.lambda1)
 
@@ -157,6 +161,8 @@ class Supporter:
             last = self._last_request.get(sid)
             if last is None or req.step >= last[1].step:
                 self._last_request[sid] = (step, req)
+            if self.params.seeker_knowledge and req.pos is not None and sid in self._seeker_has:
+                mark_window(self._seeker_has[sid], req.pos, self.params.n_s)
         requests = {sid: r for sid, (got, r) in self._last_request.items()
                     if sid in active and step - got <= self.params.request_max_age}
         self._decide_motion(requests, active, report)
@@ -221,8 +227,15 @@ class Supporter:
             # Upsilon^s: the way-points the supporter has explored (footnote of eq. 13)
             upsilon = [q for q in req.waypoints if self.known[q[1], q[0]]]
             roi = region_of_interest(self.shape, upsilon, p.alpha, p.beta, p.sigma, p.roi_weight_order)
-            t_prev = transfer_map(self.sent[sid], self.occ, p.phi_u)
+            holds = self.sent[sid]
+            if p.seeker_knowledge:
+                # what it sensed itself counts as held: T^s_p = o_p there, so VoI 0 (beyond the paper)
+                holds = holds | self._seeker_has[sid]
+            t_prev = transfer_map(holds, self.occ, p.phi_u)
             voi = value_of_information(roi, t_prev, self.occ, self.known)
+            if p.plan_band is not None:
+                # cells far from everything the seeker reported cannot change its plan (beyond the paper)
+                voi[~plan_band_mask(self.shape, req, p.plan_band)] = 0.0
             if self.reliable:
                 voi[self._pending[sid]] = 0.0  # in flight: neither informative nor a candidate
             vois[sid] = voi
@@ -262,6 +275,29 @@ class Supporter:
     def moved(self, pos: Cell) -> None:
         self.pos = pos
         self.trajectory.append(pos)
+
+
+def mark_window(mask: np.ndarray, pos: Cell, n: int) -> None:
+    """Set the n x n window centred on ``pos`` (clipped to the map) in ``mask``."""
+    r = n // 2
+    x, y = pos
+    mask[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = True
+
+
+def plan_band_mask(shape: tuple[int, int], req: PathRequest, band: int) -> np.ndarray:
+    """The cells within Chebyshev distance ``band`` of the seeker's reported path (beyond the paper).
+
+    The reported path is its position (when the request carries it), its way-points
+    rho (eq. 5, every m-th unknown cell of pi_hat) and its goal. A costlier-than-assumed
+    cell off the seeker's path cannot change its optimal plan; a cheaper one far from
+    it could only through a long detour. With band >= m - 1 every unknown cell of
+    pi_hat near a way-point lies inside.
+    """
+    mask = np.zeros(shape, dtype=bool)
+    pts = list(req.waypoints) + [req.goal] + ([req.pos] if req.pos is not None else [])
+    for q in pts:
+        mark_window(mask, q, 2 * band + 1)
+    return mask
 
 
 def paper_cells(policy: str, n_h: int, n_seekers: int, steps: int, cells_sent: int) -> int:

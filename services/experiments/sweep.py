@@ -209,6 +209,8 @@ def scenario_fingerprint(sc, code: str | None = None) -> dict:
             "config": _sha(cfg.read_bytes()) if cfg is not None and cfg.is_file() else "none",
             "map": map_digest(Path(sc.map_path)),
             "code": code or code_version(),
+            # a --profile changes results without changing the config file
+            "params": sc.params.to_dict(),
             # faulty links change results without changing the config file
             "links": sc.links.to_json() if getattr(sc, "links", None) is not None and not sc.links.perfect
             else None}

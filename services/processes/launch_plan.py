@@ -183,6 +183,8 @@ def scenario_argv(args: argparse.Namespace, *, framework: bool = True) -> list[s
             out += [flag, str(value)]
     for window in getattr(args, "outage", None) or ():
         out += ["--outage", str(window)]
+    if getattr(args, "profile", None) not in (None, "paper"):  # paper is every process's default
+        out += ["--profile", str(args.profile)]
     return out
 
 
