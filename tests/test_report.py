@@ -231,3 +231,24 @@ def test_report_markdown_compares_ratios_not_absolute_costs(tmp_path):
     assert "![terrain32 trade-off](terrain32/tradeoff.png)" in md
     assert md.count("- **") == 5 and "Table 1 shape" in md
     assert not math.isnan(report.group_stats(rows)[("ui", None)].cost[0])
+
+
+def test_profile_section_compares_milp1_under_both_profiles_against_fi1(tmp_path):
+    paper = sweep_rows(map_name="terrain32")
+    for r in paper:
+        r["cells_sent_paper"] = r["cells_sent"] * 2 if r["framework"].startswith("fi") else r["cells_sent"]
+    beyond = [dict(r, cells_sent=r["cells_sent"] // 4, bits_sent=r["bits_sent"] // 4,
+                   cells_sent_paper=r["cells_sent"] // 4, total_cost=r["total_cost"] * 0.9)
+              for r in paper if r["framework"] == "milp1"]
+    pts = report.profile_points(paper, beyond)
+    # FI₁: cost 450, 11000 cells sent, 22000 under the paper's count; MILP₁ B=27: 480 and 1600 cells
+    assert pts["paper"][-1] == (27, pytest.approx(480 / 450), pytest.approx(1600 / 11000), pytest.approx(1600 / 22000))
+    assert pts["beyond"][-1] == (27, pytest.approx(432 / 450), pytest.approx(400 / 11000), pytest.approx(400 / 22000))
+    mr = report.MapResult("terrain32", paper, [], 27, tmp_path / "terrain32")
+    br = report.MapResult("terrain32", beyond, [], 27, tmp_path / "terrain32" / "beyond")
+    md = report.report_markdown([mr], tmp_path, trials=2, budgets=BUDGETS, beyond=[br])
+    assert "## Beyond the paper: the paper profile against the beyond profile" in md
+    assert "![profiles](profiles.png)" in md and (tmp_path / "profiles.png").is_file()
+    assert "| terrain32 | 27 | 450.0 | 187,000 / 374,000 | beyond | 0.960 | 3.6% | 1.8% | met |" in md
+    assert "| terrain32 | 27 | 450.0 | 187,000 / 374,000 | paper | 1.067 | 14.5% | 7.3% | cost missed, bits missed |" in md
+    assert "MILP₁ beyond costs 0.960× FI₁ with 1.8% of the paper's FI₁ bits" in md

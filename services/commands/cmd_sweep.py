@@ -49,7 +49,7 @@ def write_outputs(res: SweepResult, sc, *, quiet: bool = False) -> dict[str, Pat
 
 
 def _sweep_one(config: str, out: Path, args: argparse.Namespace, frameworks, budgets, *,
-               profile: str | None = None) -> tuple[SweepResult, object]:
+               profile: str | None = None, outputs: bool = True) -> tuple[SweepResult, object]:
     from services.commands.scenario_args import apply_profile
     from services.runtime.config import load_config
 
@@ -57,7 +57,8 @@ def _sweep_one(config: str, out: Path, args: argparse.Namespace, frameworks, bud
     res = run_sweep(sc, out, frameworks=frameworks, budgets=budgets, trials=args.trials, seed=args.seed,
                     jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                     table_budget=args.table_budget, progress=not args.no_progress)
-    write_outputs(res, sc)
+    if outputs:
+        write_outputs(res, sc)
     print(f"{sc.name}: {res.planned} runs, {res.ran} run now, {res.reused} reused, "
           f"{res.unreached} unreached, {res.failed} failed")
     return res, sc
@@ -98,9 +99,22 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             sum((r.get("result") or {}).get("wall_s") or 0.0 for r in res.records + res.team_records)))
         if res.interrupted:
             raise KeyboardInterrupt
+    beyond = []
+    if not args.no_beyond:
+        # The beyond profile changes only what MILP sends (UI and FI are the same under both): MILP₁ only.
+        for config, mr in zip(REPRODUCE_CONFIGS, maps):
+            sub = mr.dir / "beyond"
+            res, sc = _sweep_one(config, sub, args, ["milp1"], budgets, profile="beyond", outputs=False)
+            failed += res.failed
+            rows = [report.record_row(r) for r in res.records]
+            report.write_summary_csv(rows, sub / "summary.csv")
+            beyond.append(report.MapResult(sc.name, rows, [report.record_row(r) for r in res.team_records],
+                                           res.table_budget, sub, {"summary.csv": sub / "summary.csv"}))
+            if res.interrupted:
+                raise KeyboardInterrupt
     elapsed = time.perf_counter() - t0
     text = report.report_markdown(maps, out, trials=args.trials, budgets=budgets, elapsed_s=elapsed,
-                                  code=code_version())
+                                  code=code_version(), beyond=beyond)
     path = report.write_text(out / "report.md", text)
     for mr in maps:
         print(f"{mr.name}:")
@@ -140,6 +154,8 @@ def register(sub) -> None:
 
     r = sub.add_parser("reproduce", help="sweep terrain32, terrain64 and maze30 and write report.md against the paper")
     r.add_argument("--out", required=True, help="output directory (one sub-directory per map)")
+    r.add_argument("--no-beyond", action="store_true",
+                   help="skip the MILP₁ sweeps under --profile beyond (report.md's profile section)")
     _common(r, 50)
     r.set_defaults(func=cmd_reproduce)
 

@@ -17,7 +17,7 @@ ROI_ORDERS = ("increasing", "decreasing")
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # Every extension that measured better (docs/decisions.md, "Beyond the paper"; report.md's profile section).
-    "beyond": {"seeker_knowledge": True, "roi_weight_order": "decreasing"},
+    "beyond": {"seeker_knowledge": True, "plan_band": 6, "roi_weight_order": "decreasing"},
 }
 """``--profile``: parameter overrides on top of a config's params."""
 

@@ -523,8 +523,120 @@ class MapResult:
     wall_s: float = 0.0
 
 
+GOAL_COST = 1.02
+"""The issue's goal for MILP₁ under --profile beyond: mean cost within 1.02× FI₁'s ..."""
+GOAL_BITS = 0.05
+"""... with at most 5 % of the bits the paper's FI₁ sends (the paper's count), at B = 27."""
+
+
+def profile_points(paper_rows: Sequence[Mapping], beyond_rows: Sequence[Mapping]) -> dict:
+    """MILP₁'s trade-off under both profiles against FI₁ (whose runs are the paper profile's: the
+    profiles differ only in what MILP sends).
+
+    Returns ``{"fi1": Stats | None, "paper": [(B, cost/FI₁, data/FI₁ as sent, data/FI₁ paper's count)],
+    "beyond": [...]}``; bits are cells × b0 for both, so every data ratio is also a ratio of bits.
+    """
+    ps, bs = group_stats(paper_rows), group_stats(beyond_rows)
+    fi = _get(ps, "fi1")
+
+    def pts(st):
+        if fi is None:
+            return []
+        return [(b, st[("milp1", b)].cost[0] / fi.cost[0], st[("milp1", b)].data[0] / fi.data[0],
+                 st[("milp1", b)].data[0] / fi.data_paper[0]) for b in _budgets(st, "milp1")]
+
+    return {"fi1": fi, "paper": pts(ps), "beyond": pts(bs)}
+
+
+def draw_profiles(pairs: Sequence[tuple[str, Sequence[Mapping], Sequence[Mapping]]], path: str | Path) -> Path:
+    """One panel per map: MILP₁'s mean cost / FI₁'s against its mean bits / FI₁'s (the paper's count),
+    one star per B, under the paper profile and the beyond profile; the issue's goal box dashed."""
+    fig, axes = plt.subplots(1, max(1, len(pairs)), figsize=(5.0 * max(1, len(pairs)), 4.4), squeeze=False)
+    for ax, (name, prows, brows) in zip(axes[0], pairs):
+        pts = profile_points(prows, brows)
+        for key, colour, label in (("paper", "limegreen", "MILP₁, paper profile"),
+                                   ("beyond", "tab:purple", "MILP₁, beyond profile")):
+            ps = pts[key]
+            if not ps:
+                continue
+            xs, ys = [p[1] for p in ps], [p[3] for p in ps]
+            ax.plot(xs, ys, color=colour, linewidth=0.8, alpha=0.6)
+            ax.scatter(xs, ys, marker="*", s=100, color=colour, edgecolor="black", linewidth=0.4, zorder=3,
+                       label=label)
+            for b, x, _, y in ps:
+                if b in (3, 27, 60):
+                    ax.annotate(f"B={b}", (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
+        ax.axvline(GOAL_COST, color="grey", linestyle="--", linewidth=0.8)
+        ax.axhline(GOAL_BITS, color="grey", linestyle="--", linewidth=0.8, label="goal: 1.02× cost, 5 % bits")
+        ax.scatter([1.0], [1.0], marker="s", s=50, color="tab:blue", zorder=3, label="FI₁")
+        ax.set_yscale("log")
+        ax.set_xlabel("mean total cost / FI₁'s")
+        ax.set_ylabel("mean bits / FI₁'s bits (the paper's count)")
+        ax.set_title(name, fontsize=10)
+        ax.grid(True, alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle("MILP₁ under the paper and beyond profiles, against FI₁", fontsize=11)
+    from services.experiments.figures import save_figure
+
+    return save_figure(fig, path)
+
+
+def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_dir: Path) -> list[str]:
+    """report.md's "paper profile vs beyond profile" section (and profiles.png beside it)."""
+    from services.core.params import PROFILES
+
+    by_name = {mr.name: mr for mr in maps}
+    pairs = [(b.name, by_name[b.name].rows, b.rows) for b in beyond if b.name in by_name]
+    if not pairs:
+        return []
+    png = draw_profiles(pairs, out_dir / "profiles.png")
+    ext = ", ".join(f"`{k}: {v}`" for k, v in PROFILES["beyond"].items())
+    lines = ["## Beyond the paper: the paper profile against the beyond profile", "",
+             f"`--profile beyond` = {ext} on top of each config's parameters (docs/decisions.md, \"Beyond the "
+             "paper\"). Only MILP's choice of cells changes, so UI and FI₁ are the paper profile's runs; MILP₁ ran "
+             "under both profiles on the same trial teams and budgets. Bits are cells × b0 under both profiles "
+             "(the run encoding of the issue's second waste is not built), so a ratio of cells is a ratio of bits.",
+             "", f"![profiles]({png.relative_to(out_dir).as_posix()})", ""]
+    head = ["map", "B", "FI₁ cost", "FI₁ bits (as sent / paper's count)", "profile", "MILP₁ cost / FI₁",
+            "MILP₁ bits / FI₁ as sent", "MILP₁ bits / FI₁ paper's count", "goal (≤ 1.02×, ≤ 5 %)"]
+    body, verdicts = [], []
+    for name, prows, brows in pairs:
+        pts = profile_points(prows, brows)
+        fi = pts["fi1"]
+        b0 = next((r["bits_sent"] // r["cells_sent"] for r in prows if r.get("cells_sent")), None)
+        tb = by_name[name].table_budget
+        for key in ("paper", "beyond"):
+            p = next((q for q in pts[key] if q[0] == tb), None)
+            if fi is None or p is None:
+                continue
+            ok_cost, ok_bits = p[1] <= GOAL_COST, p[3] <= GOAL_BITS
+            if key == "beyond":
+                verdicts.append((name, ok_cost, ok_bits, p))
+            fib = (f"{fi.data[0] * b0:,.0f} / {fi.data_paper[0] * b0:,.0f}" if b0 else "–")
+            body.append([name, str(tb), f"{fi.cost[0]:.1f}", fib, key, f"{p[1]:.3f}", f"{p[2]:.1%}", f"{p[3]:.1%}",
+                         ("met" if ok_cost and ok_bits else
+                          "cost " + ("met" if ok_cost else "missed") + ", bits " + ("met" if ok_bits else "missed"))])
+    lines += [_md_table(head, body), ""]
+    for name, ok_cost, ok_bits, p in verdicts:
+        s = (f"- **{name}**: MILP₁ beyond costs {p[1]:.3f}× FI₁ with {p[3]:.1%} of the paper's FI₁ bits "
+             f"({p[2]:.1%} of what our FI₁ really sent).")
+        if not (ok_cost and ok_bits):
+            missed = [w for w, ok in (("cost", ok_cost), ("bits", ok_bits)) if not ok]
+            s += " Short of the goal on " + " and ".join(missed) + "."
+        lines.append(s)
+    lines += ["", "Across budgets (the figure): the beyond curve lies left of and below the paper's where both "
+              "extensions pay: fewer cells are informative (a seeker's own windows and the cells far from its "
+              "reported path are not), so the MILP's bound b ≤ |D^s| binds and the budget is no longer spent "
+              "on cells that change nothing. What is left: every cell still pays its two coordinates (b0 = 17 "
+              "bits on 32×32, 10 of them coordinates); the encoding that would send a run of adjacent cells once "
+              "with its origin (the issue's second waste) is not built, so this report does not say how far it "
+              "would move the curve.", ""]
+    return lines
+
+
 def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: int, budgets: Sequence[int],
-                    elapsed_s: float | None = None, code: str = "") -> str:
+                    elapsed_s: float | None = None, code: str = "",
+                    beyond: Sequence[MapResult] = ()) -> str:
     out_dir = Path(out_dir)
     paper = paper_ratios()
     cols = []
@@ -559,6 +671,7 @@ def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: i
     for o in observations({mr.name: mr.rows for mr in maps}):
         lines.append(f"- **{o.name}** — {o.sentence}")
     lines.append("")
+    lines += profile_section(maps, beyond, out_dir)
     for mr in maps:
         runs = len(mr.rows) + len(mr.team_rows)
         fails = sum(r["status"] == "failed" for r in mr.rows + mr.team_rows)
