@@ -23,16 +23,22 @@ CASES = [
     # two random trials (the lawn-mower supporter on one, the maze on the other)
     ("configs/terrain32.yaml", "milp0", 4),
     ("configs/maze30.yaml", "milp1", 7),
+    # every extension beyond the paper (--profile beyond): the positions in the path requests, the plan band
+    ("configs/terrain32.yaml", "milp1", "beyond"),
 ]
 COMPARED = ("seekers", "total_cost", "cells_sent", "bits_sent", "steps", "all_reached", "budget_cells",
-            "budget_bits", "b0_bits", "trial", "wire_bytes", "max_bits_per_period")
+            "budget_bits", "b0_bits", "trial", "wire_bytes", "max_bits_per_period", "exploration",
+            "cells_sent_paper", "bits_sent_paper")
 
 
 @pytest.mark.parametrize("config,framework,trial", CASES)
 def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     argv = ["launch", "--config", config, "--framework", framework, "--budget-cells", "27",
             "--out", str(tmp_path / "launch"), "--watchdog-s", "240"]
-    if trial is not None:
+    if trial == "beyond":
+        argv += ["--profile", "beyond"]
+        trial = None
+    elif trial is not None:
         argv += ["--trial", str(trial)]
     args = build_parser().parse_args(argv)
     rc = cmd_launch(args)

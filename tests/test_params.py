@@ -239,3 +239,25 @@ def test_negative_trial_is_a_user_error(tmp_path):
     sc = load_config(write_config(tmp_path, base_config()))
     with pytest.raises(UserError, match="trial"):
         trial_team(sc, -1)
+
+
+@pytest.mark.parametrize("data,field", [({"seeker_knowledge": 1}, "seeker_knowledge"),
+                                        ({"seeker_knowledge": "yes"}, "seeker_knowledge"),
+                                        ({"plan_band": -1}, "plan_band"), ({"plan_band": 2.5}, "plan_band"),
+                                        ({"plan_band": True}, "plan_band")])
+def test_bad_extension_params_name_the_field(data, field):
+    with pytest.raises(ConfigError, match=f"params.{field}"):
+        Params.from_mapping(data)
+
+
+def test_extensions_default_to_the_paper_and_profiles_switch_them():
+    from services.core.params import PROFILES
+
+    p = Params()
+    assert p.seeker_knowledge is False and p.plan_band is None and p.roi_weight_order == "increasing"
+    assert p.with_profile("paper") == p
+    b = p.with_profile("beyond")
+    assert {k: getattr(b, k) for k in PROFILES["beyond"]} == PROFILES["beyond"]
+    assert Params.from_mapping({"plan_band": 4}).with_profile("beyond").plan_band == PROFILES["beyond"]["plan_band"]
+    with pytest.raises(ConfigError, match="profile"):
+        p.with_profile("fastest")

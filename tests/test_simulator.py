@@ -260,3 +260,50 @@ def test_exploration_cases_count_every_index1_step(runs, fw):
         assert set(cases) == {"default", "keep", "new"} and sum(cases.values()) == r.steps
     else:
         assert cases is None
+
+
+def _window(pos, n):
+    r = n // 2
+    return {(pos[0] + dx, pos[1] + dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)}
+
+
+@pytest.mark.parametrize("fw", ["milp0", "milp1"])
+def test_seeker_knowledge_never_sends_what_the_seeker_sensed(fw):
+    """Oracle: no cell sent at step t lies in the n_s window of a position the seeker reported up to t."""
+    p = Params(seeker_knowledge=True)
+    tr = Recorder()
+    r = run_simulation(scenario(p), fw, BUDGET, transport=tr)
+    assert r.cells_sent > 0
+    reported: dict[int, set] = {}
+    by_step: dict[int, list] = {}
+    for q in tr.requests:
+        by_step.setdefault(q.step, []).append(q)
+    for m in sorted(tr.sent, key=lambda m: m.step):
+        for q in by_step.get(m.step, []):
+            if q.pos is not None:
+                reported.setdefault(q.seeker, set()).update(_window(q.pos, p.n_s))
+        for _, x, y in m.cells:
+            assert (x, y) not in reported.get(m.seeker, set()), (m.step, m.seeker, (x, y))
+    # and the paper's supporter does send such cells: the extension changes something
+    tr0 = Recorder()
+    run_simulation(scenario(), fw, BUDGET, transport=tr0)
+    windows = {q.seeker: set() for q in tr0.requests}
+    sent_in_windows = 0
+    for q in sorted(tr0.requests, key=lambda q: q.step):
+        windows[q.seeker].update(_window(q.pos, p.n_s))
+    for m in tr0.sent:
+        sent_in_windows += sum((x, y) in windows[m.seeker] for _, x, y in m.cells)
+    assert sent_in_windows > 0
+
+
+@pytest.mark.parametrize("band", [0, 2])
+def test_plan_band_sends_only_cells_near_the_reported_path(band):
+    """Oracle: every cell sent at step t lies within Chebyshev ``band`` of that step's request (pos, rho, goal)."""
+    tr = Recorder()
+    run_simulation(scenario(Params(plan_band=band)), "milp1", BUDGET, transport=tr)
+    reqs = {(q.seeker, q.step): q for q in tr.requests}
+    for m in tr.sent:
+        q = reqs[(m.seeker, m.step)]
+        pts = list(q.waypoints) + [q.goal, q.pos]
+        for _, x, y in m.cells:
+            assert min(max(abs(x - a), abs(y - b)) for a, b in pts) <= band
