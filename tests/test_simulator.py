@@ -296,11 +296,14 @@ def test_seeker_knowledge_never_sends_what_the_seeker_sensed(fw):
     assert sent_in_windows > 0
 
 
-@pytest.mark.parametrize("band", [0, 2])
-def test_plan_band_sends_only_cells_near_the_reported_path(band):
-    """Oracle: every cell sent at step t lies within Chebyshev ``band`` of that step's request (pos, rho, goal)."""
+@pytest.mark.parametrize("plan_band", [0, 1, 2])
+def test_plan_band_sends_only_cells_near_the_reported_path(plan_band):
+    """Oracle: every cell sent at step t lies within Chebyshev plan_band·⌊n_h/2⌋ of that step's request
+    (pos, rho, goal)."""
     tr = Recorder()
-    run_simulation(scenario(Params(plan_band=band)), "milp1", BUDGET, transport=tr)
+    p = Params(plan_band=plan_band)
+    band = plan_band * (p.n_h // 2)
+    run_simulation(scenario(p), "milp1", BUDGET, transport=tr)
     reqs = {(q.seeker, q.step): q for q in tr.requests}
     for m in tr.sent:
         q = reqs[(m.seeker, m.step)]

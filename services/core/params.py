@@ -17,7 +17,7 @@ ROI_ORDERS = ("increasing", "decreasing")
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # Every extension that measured better (docs/decisions.md, "Beyond the paper"; report.md's profile section).
-    "beyond": {"seeker_knowledge": True, "plan_band": 6, "roi_weight_order": "decreasing"},
+    "beyond": {"seeker_knowledge": True, "plan_band": 2, "roi_weight_order": "decreasing"},
 }
 """``--profile``: parameter overrides on top of a config's params."""
 
@@ -73,8 +73,9 @@ class Params:
     every position a seeker reported in its path requests as held by it (T^s_p = o_p,
     so VoI 0), as it counts the cells it sent."""
     plan_band: int | None = None
-    """Cells that cannot change the seeker's plan: only cells within this Chebyshev
-    distance of the seeker's reported path (position, way-points, goal) are informative
+    """Cells that cannot change the seeker's plan: only cells within plan_band x (n_h // 2)
+    cells (Chebyshev; the unit is half the supporter's window, so the band scales with the
+    map's n_h) of the seeker's reported path (position, way-points, goal) are informative
     (D^s); None = every explored cell, the paper's."""
 
     def with_profile(self, profile: str) -> "Params":
@@ -133,7 +134,7 @@ class Params:
             raise bad("seeker_knowledge", "must be true or false")
         if self.plan_band is not None and (not isinstance(self.plan_band, int) or isinstance(self.plan_band, bool)
                                            or self.plan_band < 0):
-            raise bad("plan_band", "must be an integer >= 0 (cells) or omitted")
+            raise bad("plan_band", "must be an integer >= 0 (half supporter windows) or omitted")
         if self.b0_bits is not None and (not isinstance(self.b0_bits, int) or self.b0_bits < 1):
             raise bad("b0_bits", "must be a positive integer or omitted")
         return self

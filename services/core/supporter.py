@@ -235,7 +235,7 @@ class Supporter:
             voi = value_of_information(roi, t_prev, self.occ, self.known)
             if p.plan_band is not None:
                 # cells far from everything the seeker reported cannot change its plan (beyond the paper)
-                voi[~plan_band_mask(self.shape, req, p.plan_band)] = 0.0
+                voi[~plan_band_mask(self.shape, req, p.plan_band * (p.n_h // 2))] = 0.0
             if self.reliable:
                 voi[self._pending[sid]] = 0.0  # in flight: neither informative nor a candidate
             vois[sid] = voi
