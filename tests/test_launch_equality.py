@@ -32,7 +32,7 @@ COMPARED = ("seekers", "total_cost", "cells_sent", "bits_sent", "steps", "all_re
 
 
 @pytest.mark.parametrize("config,framework,trial", CASES)
-def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
+def test_launch_equals_run(tmp_path, capsys, monkeypatch, config, framework, trial):
     argv = ["launch", "--config", config, "--framework", framework, "--budget-cells", "27",
             "--out", str(tmp_path / "launch"), "--watchdog-s", "240"]
     if trial == "beyond":
@@ -41,15 +41,32 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     elif trial is not None:
         argv += ["--trial", str(trial)]
     args = build_parser().parse_args(argv)
+    monkeypatch.delenv("FLYSEND_SIGNING_KEY", raising=False)
+    import services.processes.supervisor as supervisor
+
+    real, seen = supervisor.Supervisor.__init__, {}
+
+    def spy(self, specs, out_dir, **kw):  # the per-run key the launcher made (docs/security.md)
+        seen["key"] = kw["environ"]["FLYSEND_SIGNING_KEY"]
+        real(self, specs, out_dir, **kw)
+
+    monkeypatch.setattr(supervisor.Supervisor, "__init__", spy)
     rc = cmd_launch(args)
     out = capsys.readouterr().out
     assert rc == 0, out[-3000:]
     sc, team, budget = resolve_scenario(args)
+    # The launch signed every frame with a fresh key of its own (the default, docs/security.md);
+    # the in-process run signs when given a key: then its wire bytes are the launch's, byte for byte.
+    monkeypatch.setenv("FLYSEND_SIGNING_KEY", "cd" * 32)
     ref = run_one(sc, framework, budget, team, trial, tmp_path / "run")
     got = json.loads((tmp_path / "launch" / "result.json").read_text())
     want = json.loads((tmp_path / "run" / "result.json").read_text())
     for key in COMPARED:
         assert got.get(key) == want.get(key), key
+    # the lockstep's wall time (tick 0 to the last report) and the wait for every agent's READY
+    assert isinstance(got["wall_s"], float) and got["wall_s"] > 0
+    assert isinstance(got["ready_s"], float) and got["ready_s"] >= 0
+    assert got["rejections"] == want["rejections"] == {}
     # trajectories too, cell for cell (arrays.npz)
     from services.runtime.results import load_run
 
@@ -59,6 +76,17 @@ def test_launch_equals_run(tmp_path, capsys, config, framework, trial):
     # the wire log holds the vehicle links' traffic too (both directions of every vehicle)
     from protocol.wirelog_read import read_log
 
-    topics = {r.topic for r in read_log(tmp_path / "launch" / "wire.mcap").records}
+    records = read_log(tmp_path / "launch" / "wire.mcap").records
+    # Every frame of the run, bus and vehicle links, was signed with the launcher's key, which no
+    # file of the run contains.
+    from protocol.codec import frame_info
+
+    assert all(frame_info(r.data).signed for r in records if r.encoding == "mavlink2")
+    key = seen["key"]
+    for p in (tmp_path / "launch").rglob("*"):
+        if p.is_file():
+            data = p.read_bytes()
+            assert key.encode() not in data and bytes.fromhex(key) not in data, p
+    topics = {r.topic for r in records if r.encoding == "mavlink2"}
     n_vehicles = len(team.seekers) + (framework != "ui")
     assert len({t for t in topics if "/vehicle/" in t}) == 2 * n_vehicles
