@@ -435,7 +435,7 @@ def bad_frames(enc):
     far_wp = enc.encode(PathRequest(1, 50, 0.5, (0, 0), ((3, 21),)))[0]
     far_pos = enc.encode(PathRequest(1, 50, 0.5, (0, 0), ((3, 2),), (4, 20)))[0]
     far_patch = enc.encode(SensorPatch(1, 50, 10, 10, 11, 2, (0,) * 22))[0]
-    bad_part = raw(enc, d.MAVLink_flysend_step_done_message(1, 1, 7))
+    bad_part = raw(enc, d.MAVLink_flysend_step_done_message(1, 1, 8))  # 8: past the last FLYSEND_STEP_STATUS
     part_ge = raw(enc, d.MAVLink_flysend_map_cells_message(1, 50, 3, 17, 0, 2, 2, [0] * 244))
     part_zero = raw(enc, d.MAVLink_flysend_map_cells_message(1, 50, 3, 17, 0, 0, 0, [0] * 244))
     conflict = raw(enc, d.MAVLink_flysend_map_cells_message(1, 50, 3, 17, 1, 1, 3, [0] * 244))
