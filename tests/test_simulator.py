@@ -235,3 +235,78 @@ def test_step_limit_ends_the_run():
 def test_unknown_framework():
     with pytest.raises(ValueError):
         run_simulation(scenario(), "fi2")
+
+
+@pytest.mark.parametrize("fw", list(FRAMEWORKS))
+def test_paper_accounting_beside_what_was_sent(runs, fw):
+    """FI: the paper's count is a full n_h² window to all |R| seekers at every step 0..steps; others: as sent."""
+    r, tr = runs[fw]
+    n_h = scenario().params.n_h
+    extra = r.to_json()
+    if fw.startswith("fi"):
+        assert extra["cells_sent_paper"] == n_h * n_h * len(r.seekers) * (r.steps + 1)
+        assert extra["cells_sent_paper"] >= r.cells_sent  # clipped windows, nothing to arrived seekers
+    else:
+        assert extra["cells_sent_paper"] == r.cells_sent
+    assert extra["bits_sent_paper"] == extra["cells_sent_paper"] * r.b0_bits
+    assert extra["cells_sent"] == sum(len(m.cells) for m in tr.sent)
+
+
+@pytest.mark.parametrize("fw", list(FRAMEWORKS))
+def test_exploration_cases_count_every_index1_step(runs, fw):
+    r, _ = runs[fw]
+    cases = r.to_json().get("exploration")
+    if FRAMEWORKS[fw] in (("fi", "utility"), ("milp", "utility")):
+        assert set(cases) == {"default", "keep", "new"} and sum(cases.values()) == r.steps
+    else:
+        assert cases is None
+
+
+def _window(pos, n):
+    r = n // 2
+    return {(pos[0] + dx, pos[1] + dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)}
+
+
+@pytest.mark.parametrize("fw", ["milp0", "milp1"])
+def test_seeker_knowledge_never_sends_what_the_seeker_sensed(fw):
+    """Oracle: no cell sent at step t lies in the n_s window of a position the seeker reported up to t."""
+    p = Params(seeker_knowledge=True)
+    tr = Recorder()
+    r = run_simulation(scenario(p), fw, BUDGET, transport=tr)
+    assert r.cells_sent > 0
+    reported: dict[int, set] = {}
+    by_step: dict[int, list] = {}
+    for q in tr.requests:
+        by_step.setdefault(q.step, []).append(q)
+    for m in sorted(tr.sent, key=lambda m: m.step):
+        for q in by_step.get(m.step, []):
+            if q.pos is not None:
+                reported.setdefault(q.seeker, set()).update(_window(q.pos, p.n_s))
+        for _, x, y in m.cells:
+            assert (x, y) not in reported.get(m.seeker, set()), (m.step, m.seeker, (x, y))
+    # and the paper's supporter does send such cells: the extension changes something
+    tr0 = Recorder()
+    run_simulation(scenario(), fw, BUDGET, transport=tr0)
+    windows = {q.seeker: set() for q in tr0.requests}
+    sent_in_windows = 0
+    for q in sorted(tr0.requests, key=lambda q: q.step):
+        windows[q.seeker].update(_window(q.pos, p.n_s))
+    for m in tr0.sent:
+        sent_in_windows += sum((x, y) in windows[m.seeker] for _, x, y in m.cells)
+    assert sent_in_windows > 0
+
+
+@pytest.mark.parametrize("plan_band", [0, 1, 2])
+def test_plan_band_sends_only_cells_near_the_reported_path(plan_band):
+    """Oracle: every cell sent at step t lies within Chebyshev plan_band·⌊n_h/2⌋ of that step's request
+    (pos, rho, goal)."""
+    tr = Recorder()
+    p = Params(plan_band=plan_band)
+    band = plan_band * (p.n_h // 2)
+    run_simulation(scenario(p), "milp1", BUDGET, transport=tr)
+    reqs = {(q.seeker, q.step): q for q in tr.requests}
+    for m in tr.sent:
+        q = reqs[(m.seeker, m.step)]
+        pts = list(q.waypoints) + [q.goal, q.pos]
+        for _, x, y in m.cells:
+            assert min(max(abs(x - a), abs(y - b)) for a, b in pts) <= band

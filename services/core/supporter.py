@@ -1,5 +1,8 @@
 """The supporter (UAV): its map, where it flies and what it sends (Sections III-C to III-E).
 
+Where to fly: eqs. 7-11 (services.core.exploration); what to send: eqs.
+12-14 (services.core.voi); how much: eq. 15 (services.core.allocation).
+
 Pure state. Each step the caller feeds the supporter's own observation, then
 calls :meth:`Supporter.step` with the seekers' path requests; it returns the
 map-cell messages to send and the supporter then reports the next cell to fly.
@@ -13,7 +16,7 @@ import numpy as np
 
 from protocol.messages import Cell, CellValue, MapCells, PathRequest, SensorPatch
 from services.core.allocation import allocate_bandwidth
-from services.core.exploration import ExplorationState, select_waypoints
+from services.core.exploration import ExplorationState, select_waypoints, unexplored_waypoints
 from services.core.params import Params
 from services.core.voi import informative_mask, region_of_interest, select_cells, transfer_map, value_of_information
 
@@ -28,6 +31,8 @@ class StepReport:
     step: int
     chi_star_seeker: int | None = None
     mode: str = "default"
+    case: str | None = None
+    """The case of the switch of eq. 11 taken this step (index 1 only): default, keep or new."""
     allocation: dict[int, int] = field(default_factory=dict)
     informative: dict[int, int] = field(default_factory=dict)
 
@@ -63,6 +68,9 @@ class Supporter:
     _expired: dict[int, dict[int, list[Cell]]] = field(init=False, repr=False)
     _pending: dict[int, np.ndarray] = field(init=False, repr=False)
     _returned: dict[int, np.ndarray] = field(init=False, repr=False)
+    _seeker_has: dict[int, np.ndarray] = field(init=False, repr=False)
+    """Beyond the paper (params.seeker_knowledge): the cells each seeker has sensed itself, inferred
+    from the positions in its path requests (the n_s x n_s window around every reported position)."""
 
     def __post_init__(self) -> None:
         if self.exploration not in EXPLORATIONS:
@@ -83,6 +91,7 @@ class Supporter:
         self._expired = {sid: {} for sid in self.seeker_ids}
         self._pending = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
         self._returned = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
+        self._seeker_has = {sid: np.zeros(self.shape, dtype=bool) for sid in self.seeker_ids}
         self.trajectory = [self.start]
         self.nav = ExplorationState(w, h, self.params.n_h, self.params.lambda1)
 
@@ -152,6 +161,8 @@ class Supporter:
             last = self._last_request.get(sid)
             if last is None or req.step >= last[1].step:
                 self._last_request[sid] = (step, req)
+            if self.params.seeker_knowledge and req.pos is not None and sid in self._seeker_has:
+                mark_window(self._seeker_has[sid], req.pos, self.params.n_s)
         requests = {sid: r for sid, (got, r) in self._last_request.items()
                     if sid in active and step - got <= self.params.request_max_age}
         self._decide_motion(requests, active, report)
@@ -180,12 +191,11 @@ class Supporter:
             req = requests.get(sid)
             if req is None:
                 continue
-            # eq. (8): the way-points the supporter has not explored yet
-            chis[sid] = [q for q in req.waypoints if not self.known[q[1], q[0]]]
+            chis[sid] = unexplored_waypoints(req.waypoints, self.known)  # chi^s, eq. (7)
             eps[sid] = req.epsilon
         sid, chi_star = select_waypoints(chis, eps, self.pos, self.params.w1, self.params.w2)
         report.chi_star_seeker = sid
-        self.nav.decide(chi_star, self.pos)
+        report.case = self.nav.decide(chi_star, self.pos, sid)
 
     def _message(self, sid: int, step: int, cells: list[CellValue]) -> MapCells:
         seq = self._seq[sid]
@@ -217,8 +227,15 @@ class Supporter:
             # Upsilon^s: the way-points the supporter has explored (footnote of eq. 13)
             upsilon = [q for q in req.waypoints if self.known[q[1], q[0]]]
             roi = region_of_interest(self.shape, upsilon, p.alpha, p.beta, p.sigma, p.roi_weight_order)
-            t_prev = transfer_map(self.sent[sid], self.occ, p.phi_u)
+            holds = self.sent[sid]
+            if p.seeker_knowledge:
+                # what it sensed itself counts as held: T^s_p = o_p there, so VoI 0 (beyond the paper)
+                holds = holds | self._seeker_has[sid]
+            t_prev = transfer_map(holds, self.occ, p.phi_u)
             voi = value_of_information(roi, t_prev, self.occ, self.known)
+            if p.plan_band is not None:
+                # cells far from everything the seeker reported cannot change its plan (beyond the paper)
+                voi[~plan_band_mask(self.shape, req, p.plan_band * (p.n_h // 2))] = 0.0
             if self.reliable:
                 voi[self._pending[sid]] = 0.0  # in flight: neither informative nor a candidate
             vois[sid] = voi
@@ -258,3 +275,51 @@ class Supporter:
     def moved(self, pos: Cell) -> None:
         self.pos = pos
         self.trajectory.append(pos)
+
+
+def mark_window(mask: np.ndarray, pos: Cell, n: int) -> None:
+    """Set the n x n window centred on ``pos`` (clipped to the map) in ``mask``."""
+    r = n // 2
+    x, y = pos
+    mask[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = True
+
+
+def plan_band_mask(shape: tuple[int, int], req: PathRequest, band: int) -> np.ndarray:
+    """The cells within Chebyshev distance ``band`` of the seeker's reported path (beyond the paper).
+
+    The reported path is its position (when the request carries it), its way-points
+    rho (eq. 5, every m-th unknown cell of pi_hat) and its goal. A costlier-than-assumed
+    cell off the seeker's path cannot change its optimal plan; a cheaper one far from
+    it could only through a long detour. With band >= m - 1 every unknown cell of
+    pi_hat near a way-point lies inside.
+    """
+    mask = np.zeros(shape, dtype=bool)
+    pts = list(req.waypoints) + [req.goal] + ([req.pos] if req.pos is not None else [])
+    for q in pts:
+        mark_window(mask, q, 2 * band + 1)
+    return mask
+
+
+def paper_cells(policy: str, n_h: int, n_seekers: int, steps: int, cells_sent: int) -> int:
+    """The paper's count of the supporter's data (its Tables 1-2), in cells.
+
+    FI: a full n_h x n_h window to every seeker of R, arrived ones included,
+    at every step 0..steps: n_h² · |R| · (steps + 1) (9996 = 49·3·68 and
+    9114 = 49·3·62 in Tables 1-2). MILP sends each cell once and the paper
+    counts what it sent, so there (and for UI) it is ``cells_sent``.
+    ``cells_sent`` stays what really went on the wire (windows clipped at the
+    map's edge, nothing to arrived seekers).
+    """
+    if policy == "fi":
+        return n_h * n_h * n_seekers * (steps + 1)
+    return cells_sent
+
+
+def run_accounting(policy: str, exploration: str, n_h: int, n_seekers: int, steps: int, cells_sent: int,
+                   b0: int, cases: dict[str, int] | None) -> dict:
+    """result.json's extra fields: the paper's data count beside ours, and the eq. 11 case counts (index 1)."""
+    cells = paper_cells(policy, n_h, n_seekers, steps, cells_sent)
+    out: dict = {"cells_sent_paper": cells, "bits_sent_paper": cells * b0}
+    if exploration == "utility" and policy != "none" and cases is not None:
+        out["exploration"] = {k: int(cases.get(k, 0)) for k in ("default", "keep", "new")}
+    return out

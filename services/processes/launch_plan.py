@@ -196,6 +196,8 @@ def scenario_argv(args: argparse.Namespace, *, framework: bool = True) -> list[s
         out.append("--crop-known")
     for window in getattr(args, "outage", None) or ():
         out += ["--outage", str(window)]
+    if getattr(args, "profile", None) not in (None, "paper"):  # paper is every process's default
+        out += ["--profile", str(args.profile)]
     return out
 
 
