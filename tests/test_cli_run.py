@@ -46,6 +46,23 @@ def test_result_json_schema(paper_results):
     assert r["wire_bytes"] > r["bits_sent"] / 8  # real frames carry headers and CRCs too
 
 
+
+def test_eq11_keeps_its_path_on_the_papers_team(paper_results):
+    """`flysend run --config configs/terrain32.yaml --framework milp1 --budget-cells 27`: every case of eq. (11) ran."""
+    for fw in ("fi1", "milp1"):
+        cases = paper_results[fw]["exploration"]
+        assert cases["keep"] > 0 and cases["new"] > 0 and sum(cases.values()) == paper_results[fw]["steps"]
+    for fw in ("ui", "fi0", "milp0"):
+        assert "exploration" not in paper_results[fw]
+
+
+def test_fi_data_under_the_papers_count(paper_results):
+    for fw in ("fi0", "fi1"):
+        r = paper_results[fw]
+        assert r["cells_sent_paper"] == 7 * 7 * 3 * (r["steps"] + 1) > r["cells_sent"]
+    assert paper_results["milp1"]["cells_sent_paper"] == paper_results["milp1"]["cells_sent"]
+
+
 def test_table1_qualitative_result(paper_results):
     """Table 1's shape: everyone arrives; MILP₁ ≪ UI in cost, ≈ FI₁ in cost, a small fraction of FI₁'s data."""
     ui, fi1, milp1 = paper_results["ui"], paper_results["fi1"], paper_results["milp1"]

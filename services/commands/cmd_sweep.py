@@ -100,11 +100,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if res.interrupted:
             raise KeyboardInterrupt
     beyond = []
+    beyond_budgets = parse_budgets(args.beyond_budgets, option="--beyond-budgets") if args.beyond_budgets else budgets
     if not args.no_beyond:
         # The beyond profile changes only what MILP sends (UI and FI are the same under both): MILP₁ only.
         for config, mr in zip(REPRODUCE_CONFIGS, maps):
             sub = mr.dir / "beyond"
-            res, sc = _sweep_one(config, sub, args, ["milp1"], budgets, profile="beyond", outputs=False)
+            res, sc = _sweep_one(config, sub, args, ["milp1"], beyond_budgets, profile="beyond", outputs=False)
             failed += res.failed
             rows = [report.record_row(r) for r in res.records]
             report.write_summary_csv(rows, sub / "summary.csv")
@@ -156,6 +157,7 @@ def register(sub) -> None:
     r.add_argument("--out", required=True, help="output directory (one sub-directory per map)")
     r.add_argument("--no-beyond", action="store_true",
                    help="skip the MILP₁ sweeps under --profile beyond (report.md's profile section)")
+    r.add_argument("--beyond-budgets", help="the MILP₁ budgets of the beyond sweeps (default: --budget-cells's)")
     _common(r, 50)
     r.set_defaults(func=cmd_reproduce)
 

@@ -624,13 +624,24 @@ def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_
             missed = [w for w, ok in (("cost", ok_cost), ("bits", ok_bits)) if not ok]
             s += " Short of the goal on " + " and ".join(missed) + "."
         lines.append(s)
-    lines += ["", "Across budgets (the figure): the beyond curve lies left of and below the paper's where both "
-              "extensions pay: fewer cells are informative (a seeker's own windows and the cells far from its "
-              "reported path are not), so the MILP's bound b ≤ |D^s| binds and the budget is no longer spent "
-              "on cells that change nothing. What is left: every cell still pays its two coordinates (b0 = 17 "
+    across = []
+    for name, prows, brows in pairs:
+        pts = profile_points(prows, brows)
+        pp, bb = {q[0]: q for q in pts["paper"]}, {q[0]: q for q in pts["beyond"]}
+        common = sorted(set(pp) & set(bb))
+        if common:
+            less_bits = sum(bb[b][3] < pp[b][3] for b in common)
+            less_cost = sum(bb[b][1] <= pp[b][1] for b in common)
+            across.append(f"{name}: fewer bits at {less_bits} of {len(common)} budgets, a cost no higher at "
+                          f"{less_cost}")
+    lines += ["", "Across budgets (the figure), beyond against paper: " + "; ".join(across) + ". Fewer cells are "
+              "informative under beyond (a seeker's own windows and the cells far from its reported path are "
+              "not), so the MILP's bound b ≤ |D^s| binds and the budget is no longer spent on cells that change "
+              "nothing. What is left: every cell still pays its two coordinates (b0 = 17 "
               "bits on 32×32, 10 of them coordinates); the encoding that would send a run of adjacent cells once "
-              "with its origin (the issue's second waste) is not built, so this report does not say how far it "
-              "would move the curve.", ""]
+              "with its origin (the issue's second waste) is not built. Re-encoding the cells beyond's MILP₁ sent "
+              "as runs would save only 8–11 % of their bits (docs/decisions.md): VoI picks scattered cells, so an "
+              "encoding pays only with a selection that prefers patches, a design of its own.", ""]
     return lines
 
 
