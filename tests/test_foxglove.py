@@ -54,11 +54,11 @@ def test_decoded_fields_are_the_frame_fields():
     from protocol.dialect import flysend as fs
 
     mav = fs.MAVLink(None, srcSystem=7, srcComponent=1)
-    frame = fs.MAVLink_flysend_path_request_message(2, 9, 0.25, 3, 4, 0, 1, 2, [5, 6] + [0] * 56,
-                                                    [7, 8] + [0] * 56).pack(mav)
+    frame = fs.MAVLink_flysend_path_request_message(2, 9, 0.25, 3, 4, 0, 1, 2, 10, 11,
+                                                    [5, 6] + [0] * 55, [7, 8] + [0] * 55).pack(mav)
     name, msgid, obj = FrameDecoder().decode(frame)
     assert name == "FLYSEND_PATH_REQUEST" and msgid == 54000
-    assert obj["epsilon"] == 0.25 and obj["wp_x"][:2] == [5, 6] and obj["mavlink_header"]["sysid"] == 7
+    assert obj["epsilon"] == 0.25 and obj["wp_x"][:2] == [5, 6] and obj["pos_y"] == 11 and obj["mavlink_header"]["sysid"] == 7
     import jsonschema
 
     jsonschema.validate(obj, message_schema(msgid))

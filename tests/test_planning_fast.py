@@ -15,7 +15,10 @@ re-baselined once, for issue 12, when the seekers moved from the one-shot A*
 (ties: first pushed) to the incremental SeekerPlanner (ties: the canonical
 descent +x, -x, +y, -y on the exact cost-to-goal, see services/core/planning.py):
 equal-cost paths changed, so 24 of the 36 digests did (12 kept theirs); path
-costs still equal the Dijkstra oracle's. Regenerate only for an intended
+costs still equal the Dijkstra oracle's. Re-baselined a second time for issue 10 (eq. (11)'s keep
+case, the terrain calibrated on the baselines, path requests carrying the seeker's position): every
+terrain32/terrain64 digest and the index-1 maze30 ones changed; maze30's ui, fi0 and milp0 (no
+terrain change, no eq. (11)) kept theirs. Regenerate only for an intended
 change of behaviour:
 ``git archive <commit> | tar -x -C /tmp/base && cd /tmp/base &&
 PYTHONPATH=/tmp/base /work/main/.venv/bin/python /work/main/tests/test_planning_fast.py``
@@ -66,42 +69,42 @@ def run_digest(res) -> dict:
 GOLDEN_CASES = [(c, f, t, 27) for c in CONFIGS for f in FRAMEWORKS for t in (1, 3)] + [
     (c, f, 1, 4) for c in CONFIGS for f in ("milp0", "milp1")]
 GOLDEN: dict[str, dict] = {
-    'terrain32/ui/1/27': {'total_cost': 811.0, 'cells_sent': 0, 'steps': 35, 'sha256': '260af2fdba78f0dc4722'},
-    'terrain32/ui/3/27': {'total_cost': 1206.0, 'cells_sent': 0, 'steps': 59, 'sha256': '4a5cba2c636590fee6b6'},
-    'terrain32/fi0/1/27': {'total_cost': 811.0, 'cells_sent': 3661, 'steps': 35, 'sha256': 'c2d7f648018c95d4e5db'},
-    'terrain32/fi0/3/27': {'total_cost': 1146.0, 'cells_sent': 5292, 'steps': 59, 'sha256': '640f5207adb9286cb4c2'},
-    'terrain32/fi1/1/27': {'total_cost': 803.0, 'cells_sent': 3857, 'steps': 39, 'sha256': '4319cf3f5e4413da94e0'},
-    'terrain32/fi1/3/27': {'total_cost': 1078.0, 'cells_sent': 5096, 'steps': 53, 'sha256': '73eae80c50f9e9854b07'},
-    'terrain32/milp0/1/27': {'total_cost': 811.0, 'cells_sent': 581, 'steps': 35, 'sha256': 'fbe62b31c244001c9e5d'},
-    'terrain32/milp0/3/27': {'total_cost': 1146.0, 'cells_sent': 686, 'steps': 59, 'sha256': 'cb3b910068dc1cd6a4ec'},
-    'terrain32/milp1/1/27': {'total_cost': 803.0, 'cells_sent': 561, 'steps': 39, 'sha256': '236a71d26a3693935d4b'},
-    'terrain32/milp1/3/27': {'total_cost': 1078.0, 'cells_sent': 736, 'steps': 53, 'sha256': 'f7ca95755c609e9b9412'},
-    'terrain64/ui/1/27': {'total_cost': 1916.0, 'cells_sent': 0, 'steps': 65, 'sha256': '52fef330e8d4545c3620'},
-    'terrain64/ui/3/27': {'total_cost': 1623.0, 'cells_sent': 0, 'steps': 41, 'sha256': 'ff9ea054cb647c173ff1'},
-    'terrain64/fi0/1/27': {'total_cost': 1834.0, 'cells_sent': 35550, 'steps': 69, 'sha256': '47f0721189d79fb49489'},
-    'terrain64/fi0/3/27': {'total_cost': 1600.0, 'cells_sent': 26325, 'steps': 41, 'sha256': 'fe2cfe7cf4b828faddfa'},
-    'terrain64/fi1/1/27': {'total_cost': 1647.0, 'cells_sent': 37320, 'steps': 71, 'sha256': 'f0f9678b71a1f5595e75'},
-    'terrain64/fi1/3/27': {'total_cost': 1630.0, 'cells_sent': 26325, 'steps': 41, 'sha256': '66d11f1f4c02c48075ec'},
-    'terrain64/milp0/1/27': {'total_cost': 1847.0, 'cells_sent': 1809, 'steps': 67, 'sha256': 'ebcadb139df192b095c3'},
-    'terrain64/milp0/3/27': {'total_cost': 1618.0, 'cells_sent': 1107, 'steps': 41, 'sha256': '8765f74c14418e4dd921'},
-    'terrain64/milp1/1/27': {'total_cost': 1692.0, 'cells_sent': 1863, 'steps': 69, 'sha256': 'b76e37eabd638985e6b7'},
-    'terrain64/milp1/3/27': {'total_cost': 1625.0, 'cells_sent': 1107, 'steps': 41, 'sha256': '92ea412edf9deeea91ad'},
+    'terrain32/ui/1/27': {'total_cost': 3082.0, 'cells_sent': 0, 'steps': 133, 'sha256': '318897bbd84edac215ea'},
+    'terrain32/ui/3/27': {'total_cost': 1078.0, 'cells_sent': 0, 'steps': 72, 'sha256': '2bdfb49f70e7f3f6d53f'},
+    'terrain32/fi0/1/27': {'total_cost': 1242.0, 'cells_sent': 11305, 'steps': 117, 'sha256': '4cbae665a121480d5fca'},
+    'terrain32/fi0/3/27': {'total_cost': 714.0, 'cells_sent': 6468, 'steps': 76, 'sha256': '06e3326d487ba3066278'},
+    'terrain32/fi1/1/27': {'total_cost': 1010.0, 'cells_sent': 9149, 'steps': 95, 'sha256': 'ce8bee239fc1ffa8e892'},
+    'terrain32/fi1/3/27': {'total_cost': 373.0, 'cells_sent': 6202, 'steps': 74, 'sha256': '4477b6da438174adb7cd'},
+    'terrain32/milp0/1/27': {'total_cost': 1253.0, 'cells_sent': 1792, 'steps': 117, 'sha256': '3d31b247ef65da9ce7af'},
+    'terrain32/milp0/3/27': {'total_cost': 714.0, 'cells_sent': 849, 'steps': 76, 'sha256': 'f911e1fdbf715d8de8c8'},
+    'terrain32/milp1/1/27': {'total_cost': 1011.0, 'cells_sent': 1247, 'steps': 95, 'sha256': '1f80578e45d89867433c'},
+    'terrain32/milp1/3/27': {'total_cost': 641.0, 'cells_sent': 716, 'steps': 72, 'sha256': '0cfd91104366c1903b34'},
+    'terrain64/ui/1/27': {'total_cost': 7174.0, 'cells_sent': 0, 'steps': 341, 'sha256': '892c9e4193dc0d6e0fbc'},
+    'terrain64/ui/3/27': {'total_cost': 5995.0, 'cells_sent': 0, 'steps': 273, 'sha256': 'd963079832c8f53897d4'},
+    'terrain64/fi0/1/27': {'total_cost': 1805.0, 'cells_sent': 103950, 'steps': 220, 'sha256': '9785a797268347e778d1'},
+    'terrain64/fi0/3/27': {'total_cost': 3462.0, 'cells_sent': 96750, 'steps': 179, 'sha256': '6e95b152e250505dbffb'},
+    'terrain64/fi1/1/27': {'total_cost': 3015.0, 'cells_sent': 99450, 'steps': 239, 'sha256': 'bae589df71b52c483220'},
+    'terrain64/fi1/3/27': {'total_cost': 3090.0, 'cells_sent': 95910, 'steps': 191, 'sha256': '88cbdd918674910e9ac0'},
+    'terrain64/milp0/1/27': {'total_cost': 2145.0, 'cells_sent': 6156, 'steps': 228, 'sha256': '88cd152e84eef67b61ca'},
+    'terrain64/milp0/3/27': {'total_cost': 3721.0, 'cells_sent': 6075, 'steps': 225, 'sha256': 'd731b705fbeb1a6ed99f'},
+    'terrain64/milp1/1/27': {'total_cost': 2660.0, 'cells_sent': 4651, 'steps': 219, 'sha256': '01f841df3958cc942133'},
+    'terrain64/milp1/3/27': {'total_cost': 4360.0, 'cells_sent': 5913, 'steps': 219, 'sha256': '2e8688129b54e15b239d'},
     'maze30/ui/1/27': {'total_cost': 216.0, 'cells_sent': 0, 'steps': 105, 'sha256': '42f2b53dbc5ef2677b95'},
     'maze30/ui/3/27': {'total_cost': 221.0, 'cells_sent': 0, 'steps': 110, 'sha256': '264c0c8586bfc879042e'},
     'maze30/fi0/1/27': {'total_cost': 162.0, 'cells_sent': 7875, 'steps': 73, 'sha256': '8daf35023b9a03ed80a5'},
     'maze30/fi0/3/27': {'total_cost': 223.0, 'cells_sent': 10927, 'steps': 99, 'sha256': '57c0fb4c44660a89f390'},
-    'maze30/fi1/1/27': {'total_cost': 112.0, 'cells_sent': 5425, 'steps': 45, 'sha256': '6456cd83327f72f0a368'},
-    'maze30/fi1/3/27': {'total_cost': 137.0, 'cells_sent': 6713, 'steps': 56, 'sha256': '5c7fc91a728bf9663986'},
+    'maze30/fi1/1/27': {'total_cost': 112.0, 'cells_sent': 5425, 'steps': 43, 'sha256': '90395db77368814fff0e'},
+    'maze30/fi1/3/27': {'total_cost': 133.0, 'cells_sent': 6517, 'steps': 54, 'sha256': 'f1ba8d42b637f8bb7a49'},
     'maze30/milp0/1/27': {'total_cost': 144.0, 'cells_sent': 1227, 'steps': 73, 'sha256': '3ef2addde62e94fcf37a'},
     'maze30/milp0/3/27': {'total_cost': 197.0, 'cells_sent': 1317, 'steps': 99, 'sha256': '325e2e599de246bf2c3e'},
-    'maze30/milp1/1/27': {'total_cost': 114.0, 'cells_sent': 855, 'steps': 45, 'sha256': 'acffc61bf6c0dc8bc4be'},
-    'maze30/milp1/3/27': {'total_cost': 163.0, 'cells_sent': 1223, 'steps': 66, 'sha256': '1dbc949b0bac34d76cb5'},
-    'terrain32/milp0/1/4': {'total_cost': 811.0, 'cells_sent': 140, 'steps': 35, 'sha256': '21f9d3033773fb28790f'},
-    'terrain32/milp1/1/4': {'total_cost': 803.0, 'cells_sent': 156, 'steps': 39, 'sha256': '01e470e3d526004371f9'},
-    'terrain64/milp0/1/4': {'total_cost': 1847.0, 'cells_sent': 268, 'steps': 67, 'sha256': '480af2a07ce3ab6d2ac2'},
-    'terrain64/milp1/1/4': {'total_cost': 1684.0, 'cells_sent': 276, 'steps': 69, 'sha256': '718fdd79c7fe1d6ea550'},
+    'maze30/milp1/1/27': {'total_cost': 128.0, 'cells_sent': 875, 'steps': 53, 'sha256': '607e36f5c2ad479a055d'},
+    'maze30/milp1/3/27': {'total_cost': 153.0, 'cells_sent': 1035, 'steps': 58, 'sha256': 'a3c55a2b8b82b49bae02'},
+    'terrain32/milp0/1/4': {'total_cost': 1922.0, 'cells_sent': 596, 'steps': 149, 'sha256': 'c4cc18d5457d893178ff'},
+    'terrain32/milp1/1/4': {'total_cost': 1056.0, 'cells_sent': 516, 'steps': 129, 'sha256': '2b931ff3c24b052a5c37'},
+    'terrain64/milp0/1/4': {'total_cost': 4431.0, 'cells_sent': 1276, 'steps': 319, 'sha256': 'a42be4a32bc317419070'},
+    'terrain64/milp1/1/4': {'total_cost': 4040.0, 'cells_sent': 1200, 'steps': 300, 'sha256': 'e9d0dad91c7bdce02cf0'},
     'maze30/milp0/1/4': {'total_cost': 126.0, 'cells_sent': 228, 'steps': 57, 'sha256': 'a7faf872ea6ab5e0fe3d'},
-    'maze30/milp1/1/4': {'total_cost': 190.0, 'cells_sent': 368, 'steps': 92, 'sha256': '0a71a7686241a4504702'},
+    'maze30/milp1/1/4': {'total_cost': 146.0, 'cells_sent': 296, 'steps': 74, 'sha256': 'b4fe9765680712ed3dd5'},
 }
 
 
