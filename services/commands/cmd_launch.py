@@ -19,20 +19,13 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-    from types import SimpleNamespace
-
     from protocol.keys import check_run_id
     from protocol.errors import UserError
-    from services.core.scenario import FRAMEWORK_LABELS
-    from services.processes.supervisor import Supervisor
 
     try:
         check_run_id(args.run_id)
     except ValueError as exc:
         raise UserError(f"--run-id: {exc}") from None
-    from protocol import checkpoint
-
     clock_extra = ["--progress"]
     if getattr(args, "foxglove", None) is not None:
         from services.runtime.live import parse_address
@@ -43,6 +36,21 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from services.commands.cmd_run import check_out
 
     check_out(out, getattr(args, "force", False))  # never mix two runs in one folder
+    from services.processes.zygote import ForkServer
+
+    # The fork server imports what every process imports while we plan (README, Performance).
+    with ForkServer() as zygote:
+        return _launch(args, out, clock_extra, zygote)
+
+
+def _launch(args: argparse.Namespace, out: Path, clock_extra: list[str], zygote) -> int:
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from protocol import checkpoint
+    from services.core.scenario import FRAMEWORK_LABELS
+    from services.processes.supervisor import Supervisor
+
     if out.exists() and getattr(args, "force", False):
         import shutil
 
@@ -57,7 +65,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     try:
         with Supervisor(specs, out, main="clock", grace_s=args.grace_s, watchdog_s=args.watchdog_s,
                         max_restarts=getattr(args, "max_restarts", 3), restart_env={checkpoint.RESUME_ENV: "1"},
-                        parallel=True, environ=run_environ(args), stdout=progress) as sup:
+                        parallel=True, environ=run_environ(args), stdout=progress, fork_server=zygote) as sup:
             rc = sup.wait()
     finally:
         progress.end()

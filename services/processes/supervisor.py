@@ -103,7 +103,8 @@ class Supervisor:
                  ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S, stdout: IO[str] | None = None,
                  stderr: IO[str] | None = None, environ: Mapping[str, str] | None = None,
                  handle_signals: bool = True, max_restarts: int = 0,
-                 restart_env: Mapping[str, str] | None = None, parallel: bool = False) -> None:
+                 restart_env: Mapping[str, str] | None = None, parallel: bool = False,
+                 fork_server=None) -> None:
         names = [s.name for s in specs]
         if len(set(names)) != len(names):
             raise ValueError(f"process names must be unique: {names}")
@@ -116,6 +117,9 @@ class Supervisor:
         self.watchdog_s = watchdog_s
         self.ready_timeout_s = ready_timeout_s
         self.parallel = bool(parallel)
+        self.fork_server = fork_server
+        """A :class:`services.processes.zygote.ForkServer`: the ``flysend`` processes it accepts are
+        forked from it (imports shared) instead of exec'ing their argv; None: exec every one."""
         self._out = stdout if stdout is not None else sys.stdout
         self._err = stderr if stderr is not None else sys.stderr
         self._environ = os.environ if environ is None else environ
@@ -205,11 +209,13 @@ class Supervisor:
         if restart:
             env.update(self.restart_env)
         try:
-            proc = subprocess.Popen(
-                spec.argv, env=env, stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, process_group=0,
-                preexec_fn=_child_setup(os.getpid()),
-            )
+            proc = self._fork(spec, env)
+            if proc is None:
+                proc = subprocess.Popen(
+                    spec.argv, env=env, stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, process_group=0,
+                    preexec_fn=_child_setup(os.getpid()),
+                )
         except BaseException:
             log.close()
             raise
@@ -223,6 +229,27 @@ class Supervisor:
             child.readers.append(t)
         threading.Thread(target=self._reap, args=(child,), daemon=True, name=f"wait-{spec.name}").start()
         return child
+
+    def _fork(self, spec: ProcessSpec, env: Mapping[str, str]):
+        """``spec`` forked by the fork server, or None (no server, not a flysend command line, or the
+        server failed: then it and every later process are exec'd, after one line on stderr)."""
+        fs = self.fork_server
+        if fs is None or not fs.accepts(spec.argv):
+            return None
+        from services.processes.zygote import ForkServerError
+
+        try:
+            return fs.spawn(spec.argv, env)
+        except ForkServerError as exc:
+            self.fork_server = None
+            with self._lock:
+                try:
+                    self._err.write(f"flysend launch: the fork server failed ({exc}); starting the processes "
+                                    f"as new interpreters\n")
+                    self._err.flush()
+                except (OSError, ValueError):
+                    pass
+            return None
 
     def _await_ready(self, child: _Child, limit: float) -> None:
         while not child.ready.is_set():
