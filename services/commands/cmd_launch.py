@@ -73,7 +73,7 @@ def _launch(args: argparse.Namespace, out: Path, clock_extra: list[str], zygote)
     if rc == 0 and result.exists():
         from services.experiments.tables import table1
 
-        data = reconcile_restarts(result, sup.restarts)
+        data = reconcile_restarts(result, sup.restarts, sup.cpu_s)
         seekers = [SimpleNamespace(cost=s["cost"], reached=s["reached"]) for s in data["seekers"]]
         row = SimpleNamespace(seekers=seekers, total_cost=data["total_cost"], cells_sent=data["cells_sent"])
         print(table1([(FRAMEWORK_LABELS.get(args.framework, args.framework), row)]))

@@ -398,10 +398,11 @@ def _local_argv(argv: list[str]) -> list[str]:
     return [sys.executable, "-m", "services.commands.cli", *argv[1:]] if argv[:1] == ["flysend"] else list(argv)
 
 
-def reconcile_restarts(result: Path, performed: Sequence[Mapping]) -> dict:
+def reconcile_restarts(result: Path, performed: Sequence[Mapping], cpu_s: Mapping[str, float] | None = None) -> dict:
     """result.json's ``restarts`` (what the clock learnt) made to agree with the restarts the supervisor
     performed: one the clock never heard of (e.g. a vehicle restarted after its last exchange) is added
-    with ``"step": null``. Returns the (possibly rewritten) result."""
+    with ``"step": null``. ``cpu_s`` (the supervisor's CPU seconds per process) goes in as
+    ``process_cpu_s``. Returns the (possibly rewritten) result."""
     import json
     from collections import Counter
 
@@ -415,6 +416,9 @@ def reconcile_restarts(result: Path, performed: Sequence[Mapping]) -> dict:
             missing.append({"process": r["process"], "step": None})
     if missing:
         data["restarts"] = list(data.get("restarts", [])) + missing
+    if cpu_s:
+        data["process_cpu_s"] = dict(cpu_s)
+    if missing or cpu_s:
         tmp = result.with_suffix(".tmp")
         tmp.write_text(json.dumps(data, indent=2) + "\n")
         tmp.replace(result)

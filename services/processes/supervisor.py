@@ -139,6 +139,8 @@ class Supervisor:
         self.failures: list[str] = []
         self.returncode: int | None = None
         self.exit_codes: dict[str, int] = {}
+        self.cpu_s: dict[str, float] = {}
+        """CPU seconds (user + system) per process that reported them (the forked ones), restarts summed."""
 
     # ------------------------------------------------------------ life cycle
 
@@ -388,6 +390,10 @@ class Supervisor:
                 child.log.close()
 
     def _finish(self) -> int:
+        for child in self._retired + list(self._children.values()):
+            cpu = getattr(child.proc, "cpu_s", None)
+            if cpu is not None:
+                self.cpu_s[child.name] = round(self.cpu_s.get(child.name, 0.0) + cpu, 3)
         for child in self._children.values():
             rc = child.proc.returncode
             self.exit_codes[child.name] = rc
