@@ -50,6 +50,14 @@ def _ppid(pid: int) -> int | None:
         return None
 
 
+def _ancestors(pid: int) -> list[int]:
+    out = []
+    while (parent := _ppid(pid)) not in (None, 0, 1) and len(out) < 64:
+        out.append(parent)
+        pid = parent
+    return out
+
+
 # How each launched process is recognised in /proc (its argv, see services/processes/launch_plan.py).
 PATTERNS = {"clock": "service clock", "supporter": "service supporter", "uav": "sitl uav"}
 
@@ -99,7 +107,8 @@ class Launch:
     def pid_of(self, name: str) -> int:
         pat = pattern_of(name)
         for d in os.listdir("/proc"):
-            if d.isdigit() and _ppid(int(d)) == self.proc.pid:
+            # A process of the launch: forked by the launcher's fork server, or started by the launcher.
+            if d.isdigit() and self.proc.pid in _ancestors(int(d)):
                 try:
                     argv = " ".join(Path(f"/proc/{d}/cmdline").read_text().split("\0"))
                 except OSError:

@@ -587,6 +587,63 @@ def _merged(*counters) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
+class _Recorder:
+    """The clock's recorder thread: records step k (wire log, bus views, progress lines) while the
+    clock ticks step k + 1, in step order. An error in it ends the run at the clock's next
+    :meth:`record` or at :meth:`finish`."""
+
+    def __init__(self, clock: ClockService) -> None:
+        import queue
+        import threading
+
+        self.clock = clock
+        self.jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        self.patient = True
+        self.thread = threading.Thread(target=self._work, name="recorder", daemon=True)
+        self.thread.start()
+
+    def record(self, step: int, done_frames: int, seekers_out: int | None) -> None:
+        """Record ``step`` (``seekers_out``: seekers done after it, for the progress line; None: the
+        run's end, the reports included)."""
+        self._raise()
+        self.jobs.put((step, done_frames, seekers_out))
+
+    def _work(self) -> None:
+        c = self.clock
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            if self.error is not None:
+                continue
+            step, done_frames, out = job
+            try:
+                c._record(step, done_frames, last=out is None, patient=self.patient)
+                if out is not None:
+                    c._recorded(step, out)
+            except BaseException as exc:  # noqa: BLE001 - handed to the clock's thread
+                self.error = exc
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            err, self.error = self.error, None
+            raise err
+
+    def finish(self) -> None:
+        """Wait until every step is recorded."""
+        self.jobs.put(None)
+        self.thread.join()
+        self._raise()
+
+    def stop(self) -> None:
+        """After an error elsewhere: record what is there without waiting for missing frames."""
+        if self.thread.is_alive():
+            self.patient = False
+            self.jobs.put(None)
+            self.thread.join()
+
+
 class ClockService:
     """The lockstep clock and recorder: ticks, wire log, and result.json from the agents' reports."""
 
@@ -615,7 +672,16 @@ class ClockService:
         also log ``clock: progress step=K max=N done=D/R cells=C bits=B`` after every step (``flysend
         launch`` shows it as a progress line)."""
         self.progress = progress
-        self._log = log if log is not None else (lambda line: print(line, flush=True))
+        import threading
+
+        log_lock = threading.Lock()  # the recorder thread logs too: whole lines
+        sink = log if log is not None else (lambda line: print(line, flush=True))
+
+        def _log(line: str) -> None:
+            with log_lock:
+                sink(line)
+
+        self._log = _log
         self.progress_every = progress_every
         self.restarts: list[dict] = []
         """``{"process", "step"}`` per restarted process, in the order learnt of (result.json ``restarts``)."""
@@ -665,21 +731,28 @@ class ClockService:
                 if isinstance(v, StepDone) and keys.parse_key(key)[1] == v.agent:
                     return v
 
-    def _record(self, step: int) -> None:
+    def _record(self, step: int, done_frames: int, *, last: bool = False, patient: bool = True) -> None:
+        """Record step ``step``: the tap's frames up to the ``done_frames``-th step report (the
+        count the clock had taken when it finished the step); ``last``: and everything after it.
+
+        Each step report reaches our two subscriptions one after the other: wait until the tap
+        holds every report the clock acted on in this step, so that each lands in its own step's
+        chunk (what a publisher sent before its report is in the tap by then, too). Frames after
+        it are the next step's: Zenoh hands a sample to every matching subscription of a session
+        as it routes it, so a report is in the tap's queue before the clock can have acted on it
+        and ticked the next step (our own next tick, delivered locally, comes after it)."""
         from services.runtime.recording import STEP_NS
 
-        frames = self.tap.drain()
-        self._tap_done += sum(1 for key, _ in frames if keys.parse_key(key)[0] == "done")
-        # Each step report reaches our two subscriptions one after the other: wait until the
-        # recorder has every report the clock acted on, so that each lands in its own step's chunk
-        # (what a publisher sent before its report is in the tap by then, too).
-        while self._tap_done < self._done_frames:
+        frames = []
+        while self._tap_done < done_frames:
             try:
-                key, frame = self.tap.get(self.timeout_s)
+                key, frame = self.tap.get(self.timeout_s if patient else 0)
             except BusTimeout:
                 break
             frames.append((key, frame))
             self._tap_done += keys.parse_key(key)[0] == "done"
+        if last:
+            frames += self.tap.drain()
         if self.writer is None:
             for key, frame in frames:
                 self.views.feed(key, frame)
@@ -708,6 +781,15 @@ class ClockService:
         self.views.log(self.writer, step)
         self.writer.end_step(step)
 
+    def _recorded(self, step: int, seekers_out: int) -> None:
+        """The lines after step ``step`` is recorded."""
+        if self.progress_every and step % self.progress_every == 0:
+            self._log(f"clock: step {step} recorded")
+        if self.progress:
+            spec = self.spec
+            self._log(f"clock: progress step={step + 1} max={spec.sc.max_steps} done={seekers_out}/"
+                      f"{len(spec.seeker_ids)} cells={self.views.cells_sent} bits={self.views.cells_sent * spec.b0}")
+
     def run(self) -> RunResult:
         spec = self.spec
         agents = spec.agents
@@ -718,6 +800,7 @@ class ClockService:
         max_steps = spec.sc.max_steps
         step = 0
         t0 = self._now() if self.rate_hz else 0.0
+        recorder = _Recorder(self)
         try:
             for step in range(max_steps + 1):
                 if step == max_steps:
@@ -737,18 +820,16 @@ class ClockService:
                     self.tick_times.append(self._now() - due)
                 self.ep.tick(step)
                 out = self._wait_done(step, agents)
-                self._record(step)
-                if self.progress_every and step % self.progress_every == 0:
-                    self._log(f"clock: step {step} recorded")
-                if self.progress:
-                    self._log(f"clock: progress step={step + 1} max={max_steps} done={len(out & seekers)}/"
-                              f"{len(seekers)} cells={self.views.cells_sent} bits={self.views.cells_sent * spec.b0}")
+                # Recorded while the agents do the next step (off the lockstep's critical path).
+                recorder.record(step, self._done_frames, len(out & seekers))
                 if seekers <= out:
                     break
             self.ep.tick(step, RunState.FINISHED)
             reports = self._wait_reports(agents, step)
-            self._record(step)
+            recorder.record(step, self._done_frames, None)
+            recorder.finish()
         finally:
+            recorder.stop()
             if self.writer is not None:
                 self.writer.close()
         if self._wall:

@@ -241,7 +241,7 @@ class Supervisor:
         from services.processes.zygote import ForkServerError
 
         try:
-            return fs.spawn(spec.argv, env)
+            return fs.spawn(spec.argv, env, spec.name)
         except ForkServerError as exc:
             self.fork_server = None
             with self._lock:

@@ -68,6 +68,30 @@ except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
     _prctl = None
 
 
+TITLE_ROOM = 4096
+"""Bytes of the zygote's command line (padded) that a child overwrites with its own argv, so that
+``ps`` and ``/proc/PID/cmdline`` show ``python -m services.commands.cli service seeker ...``."""
+_PR_SET_NAME = 15
+
+
+def _set_title(argv: Sequence[str], name: str | None) -> None:
+    """Best effort: show ``argv`` as this process's command line (the memory /proc/PID/cmdline
+    reads, which the zygote padded) and ``name`` as its thread name (``top``, ``ps -o comm``)."""
+    if _prctl is not None and name:
+        _prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        # fields[0] is field 3 of proc(5): arg_start and arg_end are fields 48 and 49.
+        start, end = int(fields[45]), int(fields[46])
+        text = b"\0".join(a.encode() for a in argv)[: end - start - 1]
+        with open("/proc/self/mem", "r+b", buffering=0) as mem:
+            mem.seek(start)
+            mem.write(text + b"\0" * (end - start - len(text)))
+    except (OSError, ValueError, IndexError):
+        pass
+
+
 class ForkServerError(OSError):
     """The zygote could not start a process (or is gone)."""
 
@@ -110,10 +134,12 @@ def _exit_code(exc: SystemExit) -> int:
     return 1
 
 
-def _run_child(argv: list[str], env: Mapping[str, str], out_fd: int, err_fd: int, zygote_pid: int) -> None:
+def _run_child(argv: list[str], env: Mapping[str, str], out_fd: int, err_fd: int, zygote_pid: int,
+               name: str | None = None) -> None:
     """In the forked child: become ``python -m services.commands.cli ARGV``; never returns."""
     rc = 1
     try:
+        _set_title([sys.executable, *CLI, *argv], name)
         try:
             os.setpgid(0, 0)
         except OSError:
@@ -239,7 +265,7 @@ def serve(sock: socket.socket, preload: Sequence[str] = PRELOAD) -> int:
             send({"error": f"{type(exc).__name__}: {exc}"})
             continue
         if pid == 0:
-            _run_child(req["argv"], req["env"], fds[0], fds[1], me)
+            _run_child(req["argv"], req["env"], fds[0], fds[1], me, req.get("name"))
         try:
             os.setpgid(pid, pid)  # (the child does it too: whoever is first)
         except OSError:
@@ -265,7 +291,7 @@ def serve(sock: socket.socket, preload: Sequence[str] = PRELOAD) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = list(sys.argv[1:] if argv is None else argv)
+    args = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("--title-room")]
     sock = socket.socket(fileno=int(args[0]))
     try:
         return serve(sock, args[1:] or PRELOAD)
@@ -312,7 +338,8 @@ class ForkServer:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "services.processes.zygote", str(theirs.fileno()), *preload],
+                [sys.executable, "-m", "services.processes.zygote", str(theirs.fileno()),
+                 *([] if tuple(preload) == PRELOAD else preload), "--title-room=" + " " * TITLE_ROOM],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, process_group=0,
                 env=dict(os.environ if environ is None else environ),
                 preexec_fn=_setup_zygote(os.getpid()))
@@ -364,8 +391,9 @@ class ForkServer:
         for proc in procs:
             proc._ended_with(signal.SIGKILL, None)  # a wait status: killed by SIGKILL
 
-    def spawn(self, argv: Sequence[str], env: Mapping[str, str]) -> ForkedProcess:
-        """Start ``argv`` (see :meth:`accepts`) with exactly ``env``; its stdout/stderr are pipes."""
+    def spawn(self, argv: Sequence[str], env: Mapping[str, str], name: str | None = None) -> ForkedProcess:
+        """Start ``argv`` (see :meth:`accepts`) with exactly ``env``; its stdout/stderr are pipes;
+        ``name``: its thread name (``top``)."""
         if not self.accepts(argv):
             raise ValueError(f"the zygote runs flysend command lines only, not {list(argv)[:3]}")
         out_r, out_w = os.pipe()
@@ -373,7 +401,7 @@ class ForkServer:
         try:
             with self._lock:
                 try:
-                    socket.send_fds(self._sock, [json.dumps({"argv": list(argv[3:]), "env": dict(env)}).encode()],
+                    socket.send_fds(self._sock, [json.dumps({"argv": list(argv[3:]), "env": dict(env), "name": name}).encode()],
                                     [out_w, err_w])
                 except OSError as exc:
                     raise ForkServerError(exc.errno, f"the zygote is gone ({exc.strerror})") from None
