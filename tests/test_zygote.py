@@ -198,3 +198,21 @@ def test_a_launch_reports_each_process_cpu(tmp_path, capsys):
     assert set(data["process_cpu_s"]) == {"clock", "uav", "ugv1", "supporter", "seeker1"}
     assert all(0 < v < 2 * (time.monotonic() - t0) + 1 for v in data["process_cpu_s"].values())
     assert isinstance(data["wall_s"], float) and data["wall_s"] > 0
+
+
+def test_a_launch_that_fails_early_leaves_no_fork_server(tmp_path, monkeypatch, capsys):
+    """`flysend launch` starts its fork server before parsing its arguments; a usage error or a user
+    error closes it again."""
+    from services.commands import cli
+    from services.processes import zygote
+
+    token = uuid.uuid4().hex
+    monkeypatch.setenv("FLYSEND_TEST_TOKEN", token)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["launch", "--no-such-flag", "--out", str(tmp_path / "a")])
+    assert exc.value.code == 2
+    assert cli.main(["launch", "--framework", "milp1", "--run-id", "a/b", "--out", str(tmp_path / "b")]) == 2
+    assert "--run-id" in capsys.readouterr().err
+    assert zygote._early is None
+    wait_gone(live_with_token(token), timeout=30)
+    assert live_with_token(token) == []

@@ -56,6 +56,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "log": ("protocol.logcli", "inspect, recover and export wire logs (MCAP)"),
 }
 HIDDEN_COMMANDS = {"plan": "services.commands.cmd_launch"}
+EARLY_FORK_SERVER = {"launch"}
+"""Commands that fork their processes from a fork server (services/processes/zygote.py), started first."""
 """Sub-commands that --help does not list (debugging), by module."""
 
 
@@ -112,9 +114,21 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if _command_word(argv) in EARLY_FORK_SERVER and not {"-h", "--help"} & set(argv):
+        from services.processes import zygote
+
+        zygote.prestart()  # it imports the run's modules while we import ours (README, Performance)
+        try:
+            return _main(argv)
+        finally:
+            zygote.discard()
+    return _main(argv)
+
+
+def _main(argv: list[str]) -> int:
     from protocol.errors import UserError
 
-    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:

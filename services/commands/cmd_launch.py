@@ -36,11 +36,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from services.commands.cmd_run import check_out
 
     check_out(out, getattr(args, "force", False))  # never mix two runs in one folder
-    from services.processes.zygote import ForkServer
+    from services.processes import zygote
 
     # The fork server imports what every process imports while we plan (README, Performance).
-    with ForkServer() as zygote:
-        return _launch(args, out, clock_extra, zygote)
+    with zygote.take() as fork_server:
+        return _launch(args, out, clock_extra, fork_server)
 
 
 def _launch(args: argparse.Namespace, out: Path, clock_extra: list[str], zygote) -> int:

@@ -294,9 +294,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("--title-room")]
     sock = socket.socket(fileno=int(args[0]))
     try:
-        return serve(sock, args[1:] or PRELOAD)
+        rc = serve(sock, args[1:] or PRELOAD)
     finally:
         sock.close()
+    # Nothing to tear down: skip the interpreter's (numpy's, Zenoh's) finalisation, the launcher waits for it.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
+_early: ForkServer | None = None
+
+
+def prestart() -> None:
+    """Start the fork server now, for :func:`take` to hand over later (``flysend launch`` calls this
+    before it even builds its argument parser, so that the zygote imports while the launcher does).
+    It dies with this process if nobody takes it."""
+    global _early
+    if _early is None:
+        _early = ForkServer()
+
+
+def discard() -> None:
+    """Close a :func:`prestart` server nobody took (the command failed before it needed one)."""
+    global _early
+    fs, _early = _early, None
+    if fs is not None:
+        fs.close()
+
+
+def take() -> ForkServer:
+    """The server :func:`prestart` started (it is then the caller's to close), else a new one."""
+    global _early
+    fs, _early = _early, None
+    return fs if fs is not None else ForkServer()
 
 
 # ------------------------------------------------------------------ the launcher's side
