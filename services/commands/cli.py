@@ -56,7 +56,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "log": ("protocol.logcli", "inspect, recover and export wire logs (MCAP)"),
 }
 HIDDEN_COMMANDS = {"plan": "services.commands.cmd_launch"}
-EARLY_FORK_SERVER = {"launch"}
+EARLY_FORK_SERVER = {"launch", "demo"}
 """Commands that fork their processes from a fork server (services/processes/zygote.py), started first."""
 """Sub-commands that --help does not list (debugging), by module."""
 

@@ -88,16 +88,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
     sc, team, budget = resolve_scenario(args)
     out = Path(args.out)
     rows = []
-    for fw in ("ui", "fi1", "milp1"):
-        if args.in_process:
-            res = run_one(sc, fw, budget, team, args.trial, out / fw)
-        else:
-            rc = _launch(args, fw, budget, out / fw)
-            if rc != 0:
-                raise UserError(f"the {fw} launch failed (exit {rc}); see {out / fw / 'logs'}")
-            res = load_run(out / fw)
-        label = FRAMEWORK_LABELS[fw] + (f" (B={budget})" if fw.startswith("milp") else "")
-        rows.append((label, res))
+    fork_server = None
+    if not args.in_process:
+        from services.processes import zygote
+
+        fork_server = zygote.take()  # one for the three launches (services/processes/zygote.py)
+    try:
+        for fw in ("ui", "fi1", "milp1"):
+            if args.in_process:
+                res = run_one(sc, fw, budget, team, args.trial, out / fw)
+            else:
+                rc = _launch(args, fw, budget, out / fw, fork_server)
+                if rc != 0:
+                    raise UserError(f"the {fw} launch failed (exit {rc}); see {out / fw / 'logs'}")
+                res = load_run(out / fw)
+            label = FRAMEWORK_LABELS[fw] + (f" (B={budget})" if fw.startswith("milp") else "")
+            rows.append((label, res))
+    finally:
+        if fork_server is not None:
+            fork_server.close()
     fig = draw_frames(rows, out / "frames.png", phi_obs=sc.params.phi_obs, phi_max=sc.params.phi_max,
                       title=f"{sc.name}: UI, FI₁ and MILP₁ at B = {budget} cells")
     mode = "in one process" if args.in_process else "as separate processes (flysend launch)"
@@ -109,7 +118,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if all(r.all_reached for _, r in rows) else 1
 
 
-def _launch(args: argparse.Namespace, framework: str, budget: int, out: Path) -> int:
+def _launch(args: argparse.Namespace, framework: str, budget: int, out: Path, fork_server=None) -> int:
     """One multi-process run (quietly: its output goes to out/logs/)."""
     from dataclasses import replace
 
@@ -125,7 +134,8 @@ def _launch(args: argparse.Namespace, framework: str, budget: int, out: Path) ->
     print(f"launching {framework}: {len(specs)} processes ...", flush=True)
     from services.commands.cmd_launch import run_environ
 
-    with Supervisor(specs, out, main="clock", stdout=sink, stderr=sink, environ=run_environ(ns)) as sup:
+    with Supervisor(specs, out, main="clock", stdout=sink, stderr=sink, environ=run_environ(ns), parallel=True,
+                    fork_server=fork_server) as sup:
         return sup.wait()
 
 
