@@ -6,8 +6,12 @@ measures:
 
 * whole-process wall time of each command and the CPU time (user + system) of it and every
   process it started (``RUSAGE_CHILDREN``), and their ratio (the issue's bar: launch <= 3x run);
-* launch start-up: from starting ``flysend launch`` to the clock's ``step 0 recorded`` line
-  (nine processes importing, joining the bus and their vehicles, READY to the clock);
+* launch start-up: from starting ``flysend launch`` to the clock's tick 0 (the launcher and its
+  fork server importing, nine processes forked, joining the bus and their vehicles, READY to the
+  clock): the time of the clock's ``result:`` line less result.json's ``wall_s`` (tick 0 to the
+  last report);
+* CPU per process of the launch (result.json's ``process_cpu_s``, from the fork server's
+  ``wait4``), and what is left for the launcher and its fork server;
 * per-step lockstep cost: launch's ``wall_s`` (tick 0 to the last report, result.json) over its
   steps, against run's ``wall_s`` (the in-process simulation, same algorithms and frames) over
   its steps; the difference is what the processes, the bus and the MAVLink links add per step,
@@ -70,7 +74,7 @@ def once(args: argparse.Namespace, tmp: Path, i: int) -> dict:
 
     rtt = bench_topology("peer", [64], 1000, 500)[0]["rtt_median_ms"]
     run = _timed(flysend + ["run", *scen, "--out", str(tmp / f"run{i}")])
-    launch = _timed(flysend + ["launch", *scen, "--out", str(tmp / f"launch{i}")], "[clock] clock: step 0 recorded")
+    launch = _timed(flysend + ["launch", *scen, "--out", str(tmp / f"launch{i}")], "[clock] result:")
     r = json.loads((tmp / f"run{i}" / "result.json").read_text())
     lres = json.loads((tmp / f"launch{i}" / "result.json").read_text())
     if (r["total_cost"], r["steps"], r["cells_sent"]) != (lres["total_cost"], lres["steps"], lres["cells_sent"]):
@@ -78,12 +82,15 @@ def once(args: argparse.Namespace, tmp: Path, i: int) -> dict:
     steps = lres["steps"] + 1  # ticks 0..steps
     run_step = 1000 * r["wall_s"] / steps
     launch_step = 1000 * lres["wall_s"] / steps
+    procs = lres.get("process_cpu_s", {})
     return {
         "load_1min": round(load, 2), "steps": lres["steps"],
         "run_wall_s": run["wall_s"], "run_cpu_s": run["cpu_s"], "run_sim_s": r["wall_s"],
         "launch_wall_s": launch["wall_s"], "launch_cpu_s": launch["cpu_s"],
         "wall_ratio": round(launch["wall_s"] / run["wall_s"], 2), "cpu_ratio": round(launch["cpu_s"] / run["cpu_s"], 2),
-        "start_to_step0_s": launch["marker_s"], "ready_wait_s": lres.get("ready_s"),
+        "start_to_step0_s": None if launch["marker_s"] is None else round(launch["marker_s"] - lres["wall_s"], 3),
+        "ready_wait_s": lres.get("ready_s"),
+        "process_cpu_s": procs, "launcher_cpu_s": round(launch["cpu_s"] - sum(procs.values()), 3),
         "lockstep_s": lres["wall_s"], "run_step_ms": round(run_step, 2), "launch_step_ms": round(launch_step, 2),
         "overhead_step_ms": round(launch_step - run_step, 2), "zenoh_rtt_ms": round(rtt, 3),
     }
@@ -103,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.repeat):
             rows.append(once(args, Path(tmp), i))
             print(json.dumps(rows[-1]), flush=True)
-    med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if all(r[k] is not None for r in rows)}
+    med = {k: statistics.median(r[k] for r in rows) for k in rows[0]
+           if k != "process_cpu_s" and all(r[k] is not None for r in rows)}
+    med["process_cpu_s"] = {name: statistics.median(r["process_cpu_s"].get(name, 0.0) for r in rows)
+                            for name in rows[0]["process_cpu_s"]}
     doc = {"config": args.config, "framework": args.framework, "budget_cells": args.budget_cells, "trial": args.trial,
            "python": platform.python_version(), "cpus": os.cpu_count(), "repeat": args.repeat,
            "median": med, "runs": rows}
@@ -111,8 +121,9 @@ def main(argv: list[str] | None = None) -> int:
           f"(x{med['wall_ratio']:.2f} wall, x{med['cpu_ratio']:.2f} CPU); launch start to step 0 "
           f"{med.get('start_to_step0_s', float('nan')):.2f} s; per step: run {med['run_step_ms']:.1f} ms, "
           f"launch {med['launch_step_ms']:.1f} ms (+{med['overhead_step_ms']:.1f} ms; a warm Zenoh round trip "
-          f"{med['zenoh_rtt_ms']:.2f} ms); "
-          f"load {med['load_1min']:.1f} on {os.cpu_count()} CPUs")
+          f"{med['zenoh_rtt_ms']:.2f} ms); CPU: launcher + fork server {med['launcher_cpu_s']:.2f} s, "
+          + ", ".join(f"{k} {v:.2f}" for k, v in med["process_cpu_s"].items())
+          + f" s; load {med['load_1min']:.1f} on {os.cpu_count()} CPUs")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
