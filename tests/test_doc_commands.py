@@ -52,6 +52,7 @@ RUN_ELSEWHERE = {
     "python -c \"from pymavlink import mavutil; print(mavutil.mavlink_connection('out/tb3/run.tlog', "
     "dialect='flysend').recv_match(type='FLYSEND_MAP_CELLS'))\"": "tests/test_readme_ecosystem.py",
     "mavproxy.py --master=udpin:127.0.0.1:${GCS_PORT:-14550} --dialect=flysend": "tests/test_readme_ecosystem.py",
+    ".venv/bin/python bench/bench_launch.py --repeat 3 --out out/bench/launch.json": "tests/test_bench_launch.py",
 }
 
 # Run by this file: command -> what its output must show (run in a fresh directory, so nothing it
