@@ -24,11 +24,12 @@ import pytest
 
 from services.processes.launch_plan import ProcessSpec
 from services.processes.supervisor import Supervisor
-from services.processes.zygote import CLI, ForkServer, ForkServerError, check_fork_safe, os_threads
+from services.commands.cli import FORK_SERVER_PRELOAD
+from services.processes.zygote import ForkServer, ForkServerError, check_fork_safe, os_threads
 from test_supervisor import live_with_token, wait_gone
 
 ROOT = Path(__file__).resolve().parents[1]
-FLYSEND = [sys.executable, *CLI]
+FLYSEND = [sys.executable, "-m", "services.commands.cli"]
 SITL = ["sitl", "ugv", "--seeker", "1", "--config", "configs/terrain32.yaml", "--gcs", "udpin:127.0.0.1:0"]
 
 
@@ -44,7 +45,7 @@ def _line(stream, timeout: float = 60.0) -> bytes:
 
 @pytest.fixture
 def zygote():
-    fs = ForkServer()
+    fs = ForkServer(FORK_SERVER_PRELOAD)
     yield fs
     fs.close()
 
@@ -91,6 +92,7 @@ def test_the_zygote_runs_only_flysend_command_lines(zygote):
     assert zygote.accepts([*FLYSEND, "run"])
     assert not zygote.accepts(["/bin/true"])
     assert not zygote.accepts([sys.executable, "-c", "pass"])
+    assert not zygote.accepts([sys.executable, "-m"])
     with pytest.raises(ValueError):
         zygote.spawn(["/bin/true"], _env())
 
@@ -116,7 +118,7 @@ def test_fork_safety_check_refuses_threads_and_zenoh_sessions(monkeypatch):
 
 def test_closing_the_fork_server_kills_what_is_left(tmp_path):
     token = uuid.uuid4().hex
-    fs = ForkServer(environ=_env(FLYSEND_TEST_TOKEN=token))
+    fs = ForkServer(FORK_SERVER_PRELOAD, environ=_env(FLYSEND_TEST_TOKEN=token))
     p = fs.spawn([*FLYSEND, *SITL], _env(FLYSEND_TEST_TOKEN=token))
     assert b"ready" in _line(p.stdout)
     pids = live_with_token(token)

@@ -58,6 +58,21 @@ COMMANDS: dict[str, tuple[str, str]] = {
 HIDDEN_COMMANDS = {"plan": "services.commands.cmd_launch"}
 EARLY_FORK_SERVER = {"launch", "demo"}
 """Commands that fork their processes from a fork server (services/processes/zygote.py), started first."""
+FORK_SERVER_PRELOAD = (
+    "services.commands.cli",
+    "services.commands.cmd_service",
+    "services.commands.cmd_sitl",
+    "services.processes.agents",
+    "services.runtime.recording",
+    "services.runtime.runs",
+    "protocol.zenoh_bus",
+    "protocol.mavlink_link",
+    "protocol.wirelog",
+    "protocol.mavlink_json",
+    "sim_vehicles.sitl",
+)
+"""What the fork server of a launch imports before forking: everything the clock, a service or a
+vehicle imports at its start (none of it starts a thread or opens a session on import)."""
 """Sub-commands that --help does not list (debugging), by module."""
 
 
@@ -118,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     if _command_word(argv) in EARLY_FORK_SERVER and not {"-h", "--help"} & set(argv):
         from services.processes import zygote
 
-        zygote.prestart()  # it imports the run's modules while we import ours (README, Performance)
+        zygote.prestart(FORK_SERVER_PRELOAD)  # it imports the run's modules while we import ours (README, Performance)
         try:
             return _main(argv)
         finally:

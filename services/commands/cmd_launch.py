@@ -39,7 +39,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from services.processes import zygote
 
     # The fork server imports what every process imports while we plan (README, Performance).
-    with zygote.take() as fork_server:
+    from services.commands.cli import FORK_SERVER_PRELOAD
+
+    with zygote.take(FORK_SERVER_PRELOAD) as fork_server:
         return _launch(args, out, clock_extra, fork_server)
 
 

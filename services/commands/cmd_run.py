@@ -92,7 +92,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not args.in_process:
         from services.processes import zygote
 
-        fork_server = zygote.take()  # one for the three launches (services/processes/zygote.py)
+        from services.commands.cli import FORK_SERVER_PRELOAD
+
+        fork_server = zygote.take(FORK_SERVER_PRELOAD)  # one for the three launches (services/processes/zygote.py)
     try:
         for fw in ("ui", "fi1", "milp1"):
             if args.in_process:

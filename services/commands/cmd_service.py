@@ -115,6 +115,9 @@ def cmd_clock(args: argparse.Namespace) -> int:
     from services.processes.agents import CLOCK_NAME, ClockService, ServiceError
 
     _install_signal_handlers()
+    # The recorder thread records step k while the clock waits for step k + 1's reports: let a
+    # report's arrival take the GIL from it within 0.5 ms rather than Python's default 5 ms.
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
     spec = _spec(args)
     with _bus(args, CLOCK_NAME) as bus:
         import time

@@ -3,9 +3,10 @@
 Every process of a run (the clock, the services, the vehicles) imports the same ~300 modules:
 numpy, Zenoh, pymavlink, the 1.8 MB generated dialect, the algorithms. On a 2-core machine
 nine interpreters importing them at once were most of a launch's start-up. Here one fresh
-interpreter (the *zygote*, ``python -m services.processes.zygote FD``) imports them, then
-waits on a socket; for each process the launcher asks for, it forks a copy of itself that
-runs ``flysend ARGV`` exactly as ``python -m services.commands.cli ARGV`` would: in its own
+interpreter (the *zygote*, ``python -m services.processes.zygote FD``) imports them (the
+modules its launcher names), then waits on a socket; for each process the launcher asks for, it
+forks a copy of itself that runs ``python -m MODULE ARGS`` as a new interpreter would (the
+module run as ``__main__`` by :mod:`runpy`), in its own
 process group, with its own environment, stdin on /dev/null and stdout/stderr on the pipes the
 launcher passed along (``SCM_RIGHTS``), every other descriptor closed. The processes stay
 separate processes with their own Zenoh sessions and MAVLink endpoints; only the imports are
@@ -19,8 +20,8 @@ threads (the supervisor's readers, pytest's).
 
 Protocol (one ``SOCK_SEQPACKET`` socketpair, a JSON document per packet):
 
-* launcher -> zygote: ``{"argv": [...], "env": {...}}`` with two descriptors (stdout,
-  stderr write ends); the zygote answers ``{"pid": N}`` (or ``{"error": "..."}``).
+* launcher -> zygote: ``{"module": M, "argv": [...], "env": {...}, "name": N}`` with two
+  descriptors (stdout, stderr write ends); the zygote answers ``{"pid": N}`` (or ``{"error": ...}``).
 * zygote -> launcher, whenever a child ends: ``{"exit": pid, "status": waitstatus, "cpu_s": x}``.
 * The launcher closing its end: the zygote SIGKILLs the process group of every child still
   running, reaps them and exits. A killed launcher takes the zygote along (PR_SET_PDEATHSIG)
@@ -40,25 +41,8 @@ import sys
 import threading
 from collections.abc import Mapping, Sequence
 
-PRELOAD = (
-    "services.commands.cli",
-    "services.commands.cmd_service",
-    "services.commands.cmd_sitl",
-    "services.processes.agents",
-    "services.runtime.recording",
-    "services.runtime.runs",
-    "protocol.zenoh_bus",
-    "protocol.mavlink_link",
-    "protocol.wirelog",
-    "protocol.mavlink_json",
-    "sim_vehicles.sitl",
-)
-"""What the zygote imports before forking: everything a clock, a service or a vehicle imports
-(their command modules and what those import at their start), but nothing that starts a thread
-or opens a session at import time."""
-
-CLI = ("-m", "services.commands.cli")
-"""A spec's argv the zygote can run: ``[sys.executable, "-m", "services.commands.cli", ...]``."""
+CLI = ("-m",)
+"""What a command line the zygote can run starts with after the interpreter: ``python -m MODULE ...``."""
 
 _MAX_PACKET = 1 << 20
 _PR_SET_PDEATHSIG = 1
@@ -70,7 +54,7 @@ except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
 
 TITLE_ROOM = 4096
 """Bytes of the zygote's command line (padded) that a child overwrites with its own argv, so that
-``ps`` and ``/proc/PID/cmdline`` show ``python -m services.commands.cli service seeker ...``."""
+``ps`` and ``/proc/PID/cmdline`` show e.g. ``python -m services.commands.cli service seeker ...``."""
 _PR_SET_NAME = 15
 
 
@@ -134,12 +118,12 @@ def _exit_code(exc: SystemExit) -> int:
     return 1
 
 
-def _run_child(argv: list[str], env: Mapping[str, str], out_fd: int, err_fd: int, zygote_pid: int,
-               name: str | None = None) -> None:
-    """In the forked child: become ``python -m services.commands.cli ARGV``; never returns."""
+def _run_child(module: str, argv: list[str], env: Mapping[str, str], out_fd: int, err_fd: int,
+               zygote_pid: int, name: str | None = None) -> None:
+    """In the forked child: become ``python -m MODULE ARGV``; never returns."""
     rc = 1
     try:
-        _set_title([sys.executable, *CLI, *argv], name)
+        _set_title([sys.executable, "-m", module, *argv], name)
         try:
             os.setpgid(0, 0)
         except OSError:
@@ -165,11 +149,17 @@ def _run_child(argv: list[str], env: Mapping[str, str], out_fd: int, err_fd: int
         sys.stderr = sys.__stderr__ = io.TextIOWrapper(io.FileIO(2, "w", closefd=False), encoding=enc,
                                                        errors="backslashreplace", line_buffering=True,
                                                        write_through=True)
-        from services.commands import cli
+        import runpy
+        import warnings
 
-        sys.argv = [cli.__file__, *argv]
+        sys.argv = [module, *argv]  # runpy puts the module's path in argv[0], as `python -m` does
         try:
-            rc = int(cli.main(list(argv)) or 0)
+            with warnings.catch_warnings():
+                # The module is preloaded (that is the point); `python -m` would import it afresh as
+                # __main__ beside the copy its siblings import, and so does runpy.
+                warnings.filterwarnings("ignore", message=".*found in sys.modules", category=RuntimeWarning)
+                runpy.run_module(module, run_name="__main__", alter_sys=True)
+            rc = 0
         except SystemExit as exc:
             rc = _exit_code(exc)
         except BaseException:  # noqa: BLE001 - as the interpreter would: a traceback, exit 1
@@ -202,7 +192,7 @@ def _run_child(argv: list[str], env: Mapping[str, str], out_fd: int, err_fd: int
         os._exit(rc)
 
 
-def serve(sock: socket.socket, preload: Sequence[str] = PRELOAD) -> int:
+def serve(sock: socket.socket, preload: Sequence[str] = ()) -> int:
     """The zygote's loop: fork a child per request, report every exit, until the launcher hangs up."""
     import importlib
 
@@ -265,7 +255,7 @@ def serve(sock: socket.socket, preload: Sequence[str] = PRELOAD) -> int:
             send({"error": f"{type(exc).__name__}: {exc}"})
             continue
         if pid == 0:
-            _run_child(req["argv"], req["env"], fds[0], fds[1], me, req.get("name"))
+            _run_child(req["module"], req["argv"], req["env"], fds[0], fds[1], me, req.get("name"))
         try:
             os.setpgid(pid, pid)  # (the child does it too: whoever is first)
         except OSError:
@@ -294,7 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("--title-room")]
     sock = socket.socket(fileno=int(args[0]))
     try:
-        rc = serve(sock, args[1:] or PRELOAD)
+        rc = serve(sock, args[1:])
     finally:
         sock.close()
     # Nothing to tear down: skip the interpreter's (numpy's, Zenoh's) finalisation, the launcher waits for it.
@@ -306,13 +296,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 _early: ForkServer | None = None
 
 
-def prestart() -> None:
+def prestart(preload: Sequence[str] = ()) -> None:
     """Start the fork server now, for :func:`take` to hand over later (``flysend launch`` calls this
     before it even builds its argument parser, so that the zygote imports while the launcher does).
     It dies with this process if nobody takes it."""
     global _early
     if _early is None:
-        _early = ForkServer()
+        _early = ForkServer(preload)
 
 
 def discard() -> None:
@@ -323,11 +313,11 @@ def discard() -> None:
         fs.close()
 
 
-def take() -> ForkServer:
+def take(preload: Sequence[str] = ()) -> ForkServer:
     """The server :func:`prestart` started (it is then the caller's to close), else a new one."""
     global _early
     fs, _early = _early, None
-    return fs if fs is not None else ForkServer()
+    return fs if fs is not None else ForkServer(preload)
 
 
 # ------------------------------------------------------------------ the launcher's side
@@ -365,12 +355,13 @@ class ForkedProcess:
 class ForkServer:
     """The launcher's handle on a zygote: :meth:`spawn` a process, :meth:`close` at the end."""
 
-    def __init__(self, preload: Sequence[str] = PRELOAD, *, environ: Mapping[str, str] | None = None) -> None:
+    def __init__(self, preload: Sequence[str] = (), *, environ: Mapping[str, str] | None = None) -> None:
+        """``preload``: the modules the zygote imports before it forks (what its children import)."""
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "services.processes.zygote", str(theirs.fileno()),
-                 *([] if tuple(preload) == PRELOAD else preload), "--title-room=" + " " * TITLE_ROOM],
+                 *preload, "--title-room=" + " " * TITLE_ROOM],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, process_group=0,
                 env=dict(os.environ if environ is None else environ),
                 preexec_fn=_setup_zygote(os.getpid()))
@@ -391,8 +382,8 @@ class ForkServer:
 
     @staticmethod
     def accepts(argv: Sequence[str]) -> bool:
-        """Whether the zygote can run ``argv`` (a ``flysend`` command line of this interpreter)."""
-        return len(argv) >= 3 and argv[0] == sys.executable and tuple(argv[1:3]) == CLI
+        """Whether the zygote can run ``argv``: ``python -m MODULE ...`` with this interpreter."""
+        return len(argv) >= 3 and argv[0] == sys.executable and argv[1] == "-m" and not argv[2].startswith("-")
 
     def _read(self) -> None:
         while True:
@@ -426,13 +417,13 @@ class ForkServer:
         """Start ``argv`` (see :meth:`accepts`) with exactly ``env``; its stdout/stderr are pipes;
         ``name``: its thread name (``top``)."""
         if not self.accepts(argv):
-            raise ValueError(f"the zygote runs flysend command lines only, not {list(argv)[:3]}")
+            raise ValueError(f"the zygote runs `python -m MODULE` command lines only, not {list(argv)[:3]}")
         out_r, out_w = os.pipe()
         err_r, err_w = os.pipe()
         try:
             with self._lock:
                 try:
-                    socket.send_fds(self._sock, [json.dumps({"argv": list(argv[3:]), "env": dict(env), "name": name}).encode()],
+                    socket.send_fds(self._sock, [json.dumps({"module": argv[2], "argv": list(argv[3:]), "env": dict(env), "name": name}).encode()],
                                     [out_w, err_w])
                 except OSError as exc:
                     raise ForkServerError(exc.errno, f"the zygote is gone ({exc.strerror})") from None
