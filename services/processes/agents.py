@@ -599,15 +599,14 @@ class _Recorder:
         self.clock = clock
         self.jobs: queue.SimpleQueue = queue.SimpleQueue()
         self.error: BaseException | None = None
-        self.patient = True
         self.thread = threading.Thread(target=self._work, name="recorder", daemon=True)
         self.thread.start()
 
-    def record(self, step: int, done_frames: int, seekers_out: int | None) -> None:
-        """Record ``step`` (``seekers_out``: seekers done after it, for the progress line; None: the
-        run's end, the reports included)."""
+    def record(self, step: int, frames: list, seekers_out: int | None) -> None:
+        """Record ``step``'s ``frames`` (``seekers_out``: seekers done after it, for the progress line;
+        None: the run's end)."""
         self._raise()
-        self.jobs.put((step, done_frames, seekers_out))
+        self.jobs.put((step, frames, seekers_out))
 
     def _work(self) -> None:
         c = self.clock
@@ -617,9 +616,9 @@ class _Recorder:
                 return
             if self.error is not None:
                 continue
-            step, done_frames, out = job
+            step, frames, out = job
             try:
-                c._record(step, done_frames, last=out is None, patient=self.patient)
+                c._record(step, frames)
                 if out is not None:
                     c._recorded(step, out)
             except BaseException as exc:  # noqa: BLE001 - handed to the clock's thread
@@ -637,9 +636,8 @@ class _Recorder:
         self._raise()
 
     def stop(self) -> None:
-        """After an error elsewhere: record what is there without waiting for missing frames."""
+        """After an error elsewhere: record the steps handed over, then end."""
         if self.thread.is_alive():
-            self.patient = False
             self.jobs.put(None)
             self.thread.join()
 
@@ -731,28 +729,33 @@ class ClockService:
                 if isinstance(v, StepDone) and keys.parse_key(key)[1] == v.agent:
                     return v
 
-    def _record(self, step: int, done_frames: int, *, last: bool = False, patient: bool = True) -> None:
-        """Record step ``step``: the tap's frames up to the ``done_frames``-th step report (the
-        count the clock had taken when it finished the step); ``last``: and everything after it.
+    def _take(self, *, last: bool = False) -> list[tuple[str, bytes]]:
+        """The tap's frames of the step the clock just finished: everything queued until the tap
+        holds every step report the clock acted on; ``last``: and everything after (the reports).
 
         Each step report reaches our two subscriptions one after the other: wait until the tap
-        holds every report the clock acted on in this step, so that each lands in its own step's
-        chunk (what a publisher sent before its report is in the tap by then, too). Frames after
-        it are the next step's: Zenoh hands a sample to every matching subscription of a session
-        as it routes it, so a report is in the tap's queue before the clock can have acted on it
-        and ticked the next step (our own next tick, delivered locally, comes after it)."""
-        from services.runtime.recording import STEP_NS
-
-        frames = []
-        while self._tap_done < done_frames:
+        holds every report the clock acted on, so that each lands in its own step's chunk (what a
+        publisher sent before its report is in the tap by then, too). Called before the next tick,
+        so no frame of the next step can be among them (our own tick, delivered to the tap as we
+        publish it, may otherwise come before another agent's last report). Cheap: the recording
+        itself (:meth:`_record`) runs on the recorder thread."""
+        frames = self.tap.drain()
+        self._tap_done += sum(1 for key, _ in frames if keys.parse_key(key)[0] == "done")
+        while self._tap_done < self._done_frames:
             try:
-                key, frame = self.tap.get(self.timeout_s if patient else 0)
+                key, frame = self.tap.get(self.timeout_s)
             except BusTimeout:
                 break
             frames.append((key, frame))
             self._tap_done += keys.parse_key(key)[0] == "done"
         if last:
             frames += self.tap.drain()
+        return frames
+
+    def _record(self, step: int, frames: list[tuple[str, bytes]]) -> None:
+        """Record step ``step``'s frames (from :meth:`_take`): wire log, bus views."""
+        from services.runtime.recording import STEP_NS
+
         if self.writer is None:
             for key, frame in frames:
                 self.views.feed(key, frame)
@@ -821,12 +824,12 @@ class ClockService:
                 self.ep.tick(step)
                 out = self._wait_done(step, agents)
                 # Recorded while the agents do the next step (off the lockstep's critical path).
-                recorder.record(step, self._done_frames, len(out & seekers))
+                recorder.record(step, self._take(), len(out & seekers))
                 if seekers <= out:
                     break
             self.ep.tick(step, RunState.FINISHED)
             reports = self._wait_reports(agents, step)
-            recorder.record(step, self._done_frames, None)
+            recorder.record(step, self._take(last=True), None)
             recorder.finish()
         finally:
             recorder.stop()
