@@ -62,7 +62,8 @@ def _live_client(url: str, got: dict, done: threading.Event, log: list | None = 
                 op = json.loads(msg)
                 if op.get("op") not in ("advertise", "unadvertise", "serverInfo"):
                     log.append(msg[:300])  # e.g. a status message: shown if the test fails
-                    m = re.search(r"unknown channel: (\d+)", op.get("message", ""))
+                    # "unknown channel: 59" or, from newer SDKs, "Unknown channel ID: 59"
+                    m = re.search(r"unknown channel(?: id)?:? (\d+)", op.get("message", ""), re.I)
                     if m:
                         retry += [c for c in subs.values() if c["id"] == int(m.group(1))][:1]
                 if op.get("op") == "advertise":
