@@ -12,6 +12,10 @@ the supervisor then waits until each one with a ``ready`` regex has printed it
 (``ready_timeout_s`` from the start, for each): the processes find each other
 themselves (Zenoh connections retry, a service re-sends its hello to its vehicle,
 the clock ticks once every agent said READY on the bus).
+With a ``fork_server`` (``flysend launch``: services/processes/zygote.py) every
+``python -m MODULE`` command line is forked from it, imports already done, instead
+of exec'd: the same process group, environment, pipes and death signal; its CPU
+time comes back in :attr:`Supervisor.cpu_s`.
 Output: every stdout/stderr line of a child goes to our stdout as
 ``[name] line`` and, unchanged, to ``out_dir/logs/<name>.log``.
 End: when the main process exits, the others get SIGTERM to their process
