@@ -97,23 +97,38 @@ def test_the_zygote_runs_only_flysend_command_lines(zygote):
         zygote.spawn(["/bin/true"], _env())
 
 
-def test_fork_safety_check_refuses_threads_and_zenoh_sessions(monkeypatch):
+FORK_SAFETY = textwrap.dedent("""\
+    import sys, threading
+    sys.path.insert(0, {root!r})
+    import protocol.zenoh_bus as zb
+    from services.processes.zygote import check_fork_safe, os_threads
     baseline = os_threads()
-    check_fork_safe(baseline)
+    check_fork_safe(baseline)  # a fresh interpreter: one thread, no session
+    def refused():
+        try:
+            check_fork_safe(baseline)
+        except RuntimeError as exc:
+            return str(exc)
+        return None
     stop = threading.Event()
     t = threading.Thread(target=stop.wait)
     t.start()
-    try:
-        with pytest.raises(RuntimeError, match="threads"):
-            check_fork_safe(baseline)
-    finally:
-        stop.set()
-        t.join()
-    import protocol.zenoh_bus as zb
+    print("thread:", refused())
+    stop.set()
+    t.join()
+    zb._OPEN.add(object())
+    print("session:", refused())
+    """)
 
-    monkeypatch.setattr(zb, "_OPEN", {object()})
-    with pytest.raises(RuntimeError, match="Zenoh session"):
-        check_fork_safe(os_threads())
+
+def test_fork_safety_check_refuses_threads_and_zenoh_sessions(tmp_path):
+    # In a fresh interpreter, as the zygote is (this test process has threads of its own).
+    script = tmp_path / "check.py"
+    script.write_text(FORK_SAFETY.format(root=str(ROOT)))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=True).stdout
+    lines = out.splitlines()
+    assert lines[0].startswith("thread: zygote: 2 Python") and "refusing to fork" in lines[0], out
+    assert lines[1] == "session: zygote: a Zenoh session is open; refusing to fork", out
 
 
 def test_closing_the_fork_server_kills_what_is_left(tmp_path):
