@@ -283,12 +283,12 @@ def test_index1_explores_unexplored_waypoints_then_defaults():
         return req(step, s)
 
     traj = drive(sup, occ, req_and_watch, 30)
-    # eq. (11): q_v first, on an optimal supporter path, until it is explored
+    # eq. (10): q_v first, on an optimal supporter path, until it is explored
     planned = exploration_path((1, 1), ((10, 1), target))
     assert traj[1:12] == planned[:11]
     assert known_at[target] == 11  # (11, 12): the 3x3 window reaches q_v
     assert known_at[target] < known_at[(10, 1)]  # ... and only then q_1
-    # once both are explored, chi* is empty: eq. (12) falls back to the default path
+    # once both are explored, chi* is empty: eq. (11) falls back to the default path
     assert sup.nav.mode == "default"
 
 
