@@ -249,6 +249,42 @@ def test_profile_section_compares_milp1_under_both_profiles_against_fi1(tmp_path
     md = report.report_markdown([mr], tmp_path, trials=2, budgets=BUDGETS, beyond=[br])
     assert "## Beyond the paper: the paper profile against the beyond profile" in md
     assert "![profiles](profiles.png)" in md and (tmp_path / "profiles.png").is_file()
-    assert "| terrain32 | 27 | 450.0 | 187,000 / 374,000 | beyond | 0.960 | 3.6% | 1.8% | met |" in md
-    assert "| terrain32 | 27 | 450.0 | 187,000 / 374,000 | paper | 1.067 | 14.5% | 7.3% | cost missed, bits missed |" in md
+    # every trial team has the same costs, so the paired standard error is 0
+    assert "| terrain32 | 27 | 450.0 | 187,000 / 374,000 | beyond | 0.960 ± 0.000 | 3.6% | 1.8% | met |" in md
+    assert ("| terrain32 | 27 | 450.0 | 187,000 / 374,000 | paper | 1.067 ± 0.000 | 14.5% | 7.3% | "
+            "cost missed, bits missed |") in md
     assert "MILP₁ beyond costs 0.960× FI₁ with 1.8% of the paper's FI₁ bits" in md
+    assert "The goal is met. Reading: the goal is met at B = 27;" in md
+    assert "the cost side is resolved" in md
+
+
+def test_paired_ratio_se_pairs_by_trial_team():
+    fi = [row("fi1", None, c, 100, t) for t, c in enumerate((100.0, 200.0, 300.0))]
+    same = [row("milp1", 27, c * 1.1, 10, t) for t, c in enumerate((100.0, 200.0, 300.0))]
+    assert report.paired_ratio_se(fi, same, 27) == pytest.approx(0.0, abs=1e-12)  # a constant ratio: no spread
+    noisy = [row("milp1", 27, c, 10, t) for t, c in enumerate((110.0, 180.0, 330.0))]
+    # R = 620 / 600; d = m - R f; se = sd(d) / sqrt(3) / 200
+    r = 620 / 600
+    d = [110 - r * 100, 180 - r * 200, 330 - r * 300]
+    m = sum(d) / 3
+    sd = math.sqrt(sum((x - m) ** 2 for x in d) / 2)
+    assert report.paired_ratio_se(fi, noisy, 27) == pytest.approx(sd / math.sqrt(3) / 200)
+    assert report.paired_ratio_se(fi, noisy, 9) is None  # no MILP run at that budget
+    assert report.paired_ratio_se(fi[:1], noisy, 27) is None  # one pair: no spread to measure
+
+
+def test_goal_reading_says_whether_the_budget_binds_and_what_a_lower_budget_costs():
+    # (B, cost / FI₁, bits / FI₁ as sent, bits / FI₁ paper's count)
+    pts = {"beyond": [(9, 1.10, 0.06, 0.045), (27, 1.01, 0.08, 0.058), (60, 1.00, 0.08, 0.059)]}
+    text = report.goal_reading(pts, 27, 0.03)
+    assert "the goal is met at no swept budget" in text
+    assert "B no longer binds at B = 27" in text and "98% of those at B = 60" in text
+    assert "B = 9 (4.5%), costs 1.100× FI₁" in text
+    assert "needs 14% fewer bits" in text
+    assert "the cost side is not resolved: 1.010 ± 0.030" in text
+    binds = {"beyond": [(27, 1.05, 0.02, 0.02), (60, 1.00, 0.04, 0.04)]}
+    text = report.goal_reading(binds, 27, 0.001)
+    assert "B still binds at B = 27: its bits are 50% of those at B = 60" in text
+    assert "the smallest budget within 1.02× FI₁'s cost is B = 60 (1.000×, 4.0% of the bits)" in text
+    assert "the goal is met at B = 60" in text and "the cost side is resolved" in text
+    assert report.goal_reading(binds, 12, None) == ""

@@ -86,13 +86,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     budgets = parse_budgets(args.budget_cells)
     out = Path(args.out)
     t0 = time.perf_counter()
-    maps, failed = [], 0
+    maps, failed, reused, planned = [], 0, 0, 0
     for config in REPRODUCE_CONFIGS:
         if not Path(config).is_file():
             raise UserError(f"{config}: not found (run flysend reproduce from the flysend checkout)")
         sub = out / Path(config).stem
         res, sc = _sweep_one(config, sub, args, frameworks, budgets)
         failed += res.failed
+        reused, planned = reused + res.reused, planned + res.planned
         maps.append(report.MapResult(
             sc.name, [report.record_row(r) for r in res.records], [report.record_row(r) for r in res.team_records],
             res.table_budget, sub, dict(res.files),
@@ -107,6 +108,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             sub = mr.dir / "beyond"
             res, sc = _sweep_one(config, sub, args, ["milp1"], beyond_budgets, profile="beyond", outputs=False)
             failed += res.failed
+            reused, planned = reused + res.reused, planned + res.planned
             rows = [report.record_row(r) for r in res.records]
             report.write_summary_csv(rows, sub / "summary.csv")
             beyond.append(report.MapResult(sc.name, rows, [report.record_row(r) for r in res.team_records],
@@ -115,7 +117,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                 raise KeyboardInterrupt
     elapsed = time.perf_counter() - t0
     text = report.report_markdown(maps, out, trials=args.trials, budgets=budgets, elapsed_s=elapsed,
-                                  code=code_version(), beyond=beyond)
+                                  code=code_version(), beyond=beyond, reused=reused, planned=planned)
     path = report.write_text(out / "report.md", text)
     for mr in maps:
         print(f"{mr.name}:")

@@ -548,6 +548,69 @@ def profile_points(paper_rows: Sequence[Mapping], beyond_rows: Sequence[Mapping]
     return {"fi1": fi, "paper": pts(ps), "beyond": pts(bs)}
 
 
+def paired_ratio_se(fi_rows: Sequence[Mapping], milp_rows: Sequence[Mapping], budget: int) -> float | None:
+    """Standard error of mean(MILP₁ cost) / mean(FI₁ cost) at ``budget``, paired by trial team (delta method:
+    the s.d. of m_i - R·f_i over the trials both finished, / sqrt(n) / mean(f)); None under two pairs."""
+    fi = {r["trial"]: float(r["total_cost"]) for r in fi_rows
+          if r["framework"] == "fi1" and r.get("trial") is not None and r["status"] != "failed"
+          and r.get("total_cost") is not None}
+    ml = {r["trial"]: float(r["total_cost"]) for r in milp_rows
+          if r["framework"] == "milp1" and r.get("budget_cells") == budget and r.get("trial") is not None
+          and r["status"] != "failed" and r.get("total_cost") is not None}
+    trials = sorted(set(fi) & set(ml))
+    if len(trials) < 2:
+        return None
+    mf = sum(fi[t] for t in trials) / len(trials)
+    if mf <= 0:
+        return None
+    ratio = sum(ml[t] for t in trials) / len(trials) / mf
+    _, sd = _mean_sd([ml[t] - ratio * fi[t] for t in trials])
+    return sd / math.sqrt(len(trials)) / mf
+
+
+def goal_reading(pts: Mapping, budget: int, se: float | None) -> str:
+    """Why MILP₁ under beyond meets or misses the goal at ``budget``, from its own sweep over B: which budgets
+    meet it, whether B still binds (bits at ``budget`` against the largest B's), and whether 50 trials
+    resolve the cost side (two paired standard errors)."""
+    bb = {q[0]: q for q in pts["beyond"]}
+    if budget not in bb:
+        return ""
+    _, cost, _, bits = bb[budget]
+    met = [b for b in sorted(bb) if bb[b][1] <= GOAL_COST and bb[b][3] <= GOAL_BITS]
+    parts = ["the goal is met at " + (f"B = {', '.join(map(str, met))}" if met else "no swept budget")]
+    top = max(bb)
+    if top > budget and bb[top][3] > 0:
+        share = bits / bb[top][3]
+        if share >= 0.95:
+            parts.append(f"B no longer binds at B = {budget}: its bits are {share:.0%} of those at B = {top} "
+                         f"({bb[top][3]:.1%}), so the share is set by how many cells are informative "
+                         "(D^s: near the reported path, not held by the seeker) times b0, not by B")
+        else:
+            parts.append(f"B still binds at B = {budget}: its bits are {share:.0%} of those at B = {top}")
+    if bits > GOAL_BITS:
+        under = [b for b in sorted(bb) if bb[b][3] <= GOAL_BITS]
+        if under:
+            b = under[-1]
+            parts.append(f"the largest budget within 5 % of the bits, B = {b} ({bb[b][3]:.1%}), costs "
+                         f"{bb[b][1]:.3f}× FI₁: withholding informative cells raises the cost")
+        parts.append(f"reaching 5 % at B = {budget} needs {1 - GOAL_BITS / bits:.0%} fewer bits: fewer bits a cell "
+                     "or fewer cells that count as informative")
+    if cost > GOAL_COST:
+        within = [b for b in sorted(bb) if bb[b][1] <= GOAL_COST]
+        if within:
+            b = within[0]
+            parts.append(f"the smallest budget within 1.02× FI₁'s cost is B = {b} ({bb[b][1]:.3f}×, "
+                         f"{bb[b][3]:.1%} of the bits)")
+    if se is not None:
+        if abs(cost - GOAL_COST) < 2 * se:
+            parts.append(f"the cost side is not resolved: {cost:.3f} ± {se:.3f} (paired standard error over the "
+                         "trial teams) is within two standard errors of 1.02")
+        else:
+            parts.append(f"the cost side is resolved: {cost:.3f} ± {se:.3f} (paired standard error) is more than "
+                         "two standard errors from 1.02")
+    return "; ".join(parts) + "."
+
+
 def draw_profiles(pairs: Sequence[tuple[str, Sequence[Mapping], Sequence[Mapping]]], path: str | Path) -> Path:
     """One panel per map: MILP₁'s mean cost / FI₁'s against its mean bits / FI₁'s (the paper's count),
     one star per B, under the paper profile and the beyond profile; the issue's goal box dashed."""
@@ -610,19 +673,29 @@ def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_
             if fi is None or p is None:
                 continue
             ok_cost, ok_bits = p[1] <= GOAL_COST, p[3] <= GOAL_BITS
+            se = paired_ratio_se(prows, prows if key == "paper" else brows, tb)
             if key == "beyond":
-                verdicts.append((name, ok_cost, ok_bits, p))
+                verdicts.append((name, ok_cost, ok_bits, p, se, pts))
             fib = (f"{fi.data[0] * b0:,.0f} / {fi.data_paper[0] * b0:,.0f}" if b0 else "–")
-            body.append([name, str(tb), f"{fi.cost[0]:.1f}", fib, key, f"{p[1]:.3f}", f"{p[2]:.1%}", f"{p[3]:.1%}",
+            cost_txt = f"{p[1]:.3f}" + (f" ± {se:.3f}" if se is not None else "")
+            body.append([name, str(tb), f"{fi.cost[0]:.1f}", fib, key, cost_txt, f"{p[2]:.1%}", f"{p[3]:.1%}",
                          ("met" if ok_cost and ok_bits else
                           "cost " + ("met" if ok_cost else "missed") + ", bits " + ("met" if ok_bits else "missed"))])
     lines += [_md_table(head, body), ""]
-    for name, ok_cost, ok_bits, p in verdicts:
+    lines += ["The goal (the issue's): MILP₁ under `--profile beyond` within 1.02× FI₁'s mean cost with at most "
+              "5 % of the bits the paper's FI₁ sends (the paper's count), at B = 27, on terrain32 and the maze. "
+              "Cost ± is the paired standard error of the ratio over the trial teams.", ""]
+    for name, ok_cost, ok_bits, p, se, pts in verdicts:
         s = (f"- **{name}**: MILP₁ beyond costs {p[1]:.3f}× FI₁ with {p[3]:.1%} of the paper's FI₁ bits "
              f"({p[2]:.1%} of what our FI₁ really sent).")
         if not (ok_cost and ok_bits):
             missed = [w for w, ok in (("cost", ok_cost), ("bits", ok_bits)) if not ok]
             s += " Short of the goal on " + " and ".join(missed) + "."
+        else:
+            s += " The goal is met."
+        reading = goal_reading(pts, p[0], se)
+        if reading:
+            s += " Reading: " + reading
         lines.append(s)
     across = []
     for name, prows, brows in pairs:
@@ -647,7 +720,7 @@ def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_
 
 def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: int, budgets: Sequence[int],
                     elapsed_s: float | None = None, code: str = "",
-                    beyond: Sequence[MapResult] = ()) -> str:
+                    beyond: Sequence[MapResult] = (), reused: int = 0, planned: int = 0) -> str:
     out_dir = Path(out_dir)
     paper = paper_ratios()
     cols = []
@@ -661,7 +734,10 @@ def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: i
     lines = [
         "# flysend: reproduction of Section IV of “Where to Fly, What to Send”", "",
         f"{trials} random trial teams per map, MILP budgets B = {', '.join(map(str, budgets))} cells per period; "
-        f"code version {code}." + (f" Total wall time {elapsed_s / 60:.1f} min." if elapsed_s is not None else ""), "",
+        f"code version {code}." + (f" Total wall time {elapsed_s / 60:.1f} min" + (
+            f" ({reused} of {planned} runs reused from the stores in each map's runs/ directory, so this is not "
+            "the time to run them; each map's core-minutes below are)" if reused else "") + "."
+            if elapsed_s is not None else ""), "",
         "Our maps are stand-ins built for flysend, not the paper's terrain and maze, and our random teams are not its "
         "trials, so absolute costs and cell counts differ from the paper's; compare the ratios. The paper's ratios "
         "come from its Tables 1–2 (one run of the Figure 8 team on its 32×32 terrain, B = 27): UI 6637.6, "
