@@ -279,7 +279,9 @@ def test_goal_reading_says_whether_the_budget_binds_and_what_a_lower_budget_cost
     text = report.goal_reading(pts, 27, 0.03)
     assert "the goal is met at no swept budget" in text
     assert "B no longer binds at B = 27" in text and "98% of those at B = 60" in text
-    assert "B = 9 (4.5%), costs 1.100× FI₁" in text
+    assert "B = 9 (4.5%), costs 1.100× FI₁: withholding informative cells raises the cost" in text
+    cheap = {"beyond": [(9, 1.00, 0.06, 0.045), (27, 0.99, 0.08, 0.058), (60, 1.00, 0.08, 0.059)]}
+    assert "costs 1.000× FI₁, within the cost goal too" in report.goal_reading(cheap, 27, 0.03)
     assert "needs 14% fewer bits" in text
     assert "the cost side is not resolved: 1.010 ± 0.030" in text
     binds = {"beyond": [(27, 1.05, 0.02, 0.02), (60, 1.00, 0.04, 0.04)]}

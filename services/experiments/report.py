@@ -592,7 +592,10 @@ def goal_reading(pts: Mapping, budget: int, se: float | None) -> str:
         if under:
             b = under[-1]
             parts.append(f"the largest budget within 5 % of the bits, B = {b} ({bb[b][3]:.1%}), costs "
-                         f"{bb[b][1]:.3f}× FI₁: withholding informative cells raises the cost")
+                         f"{bb[b][1]:.3f}× FI₁" + (": withholding informative cells raises the cost"
+                                                  if bb[b][1] > GOAL_COST else
+                                                  ", within the cost goal too: there the budget, not the "
+                                                  "informative set, bounds the bits"))
         parts.append(f"reaching 5 % at B = {budget} needs {1 - GOAL_BITS / bits:.0%} fewer bits: fewer bits a cell "
                      "or fewer cells that count as informative")
     if cost > GOAL_COST:
@@ -735,8 +738,9 @@ def report_markdown(maps: Sequence[MapResult], out_dir: str | Path, *, trials: i
         "# flysend: reproduction of Section IV of “Where to Fly, What to Send”", "",
         f"{trials} random trial teams per map, MILP budgets B = {', '.join(map(str, budgets))} cells per period; "
         f"code version {code}." + (f" Total wall time {elapsed_s / 60:.1f} min" + (
-            f" ({reused} of {planned} runs reused from the stores in each map's runs/ directory, so this is not "
-            "the time to run them; each map's core-minutes below are)" if reused else "") + "."
+            f": {reused} of {planned} runs were reused from the stores (each map's runs/ directory), so that is "
+            "the time to write this report, not to run them; their own time is each map's core-minutes below"
+            if reused else "") + "."
             if elapsed_s is not None else ""), "",
         "Our maps are stand-ins built for flysend, not the paper's terrain and maze, and our random teams are not its "
         "trials, so absolute costs and cell counts differ from the paper's; compare the ratios. The paper's ratios "
