@@ -34,7 +34,41 @@ SIGNING_EPOCH = 1420070400
 RUNNING, FINISHED = 0, 1
 OK, ARRIVED, FAILED, REQUESTED, READY, SENT = 0, 1, 2, 3, 6, 7
 POSITION_ONLY = 0b110111111000
-WP_PER_FRAME, CELL_BYTES, PATCH_PER_FRAME = 58, 244, 242
+WP_PER_FRAME, CELL_BYTES, PATCH_PER_FRAME = 57, 244, 242
+
+
+def wall_ticks() -> int:
+    """Now as a signing timestamp: 10 us units since 2015-01-01 00:00 UTC (§8)."""
+    return int((time.time() - SIGNING_EPOCH) * 100_000)
+
+
+class Receiver:
+    """What §3 and §8 let through: whole MAVLink 2 frames and, with a key, only those whose signature is
+    right (checked first, so a forged frame cannot move the replay state), at most 60 s ahead of our
+    clock, newer than the last accepted of their stream (link id, system, component), and a new stream
+    at most 60 s behind. One Receiver per key (§8: replay state per key)."""
+
+    def __init__(self, key: bytes | None) -> None:
+        self.key, self.last = key, {}
+
+    def frames(self, data: bytes) -> list[bytes]:
+        out, i = [], 0
+        while i + 12 <= len(data) and data[i] == 0xFD:
+            n = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            frame, i = bytes(data[i:i + n]), i + n
+            if len(frame) == n and (self.key is None or self.signed_ok(frame)):
+                out.append(frame)
+        return out
+
+    def signed_ok(self, f: bytes) -> bool:
+        if not f[2] & 1 or hashlib.sha256(self.key + f[:-6]).digest()[:6] != f[-6:]:
+            return False
+        ts, stream, now = int.from_bytes(f[-12:-6], "little"), (f[-13], f[5], f[6]), wall_ticks()
+        last = self.last.get(stream)
+        if ts > now + 6_000_000 or (last is not None and ts <= last) or (last is None and ts + 6_000_000 < now):
+            return False
+        self.last[stream] = ts
+        return True
 
 
 def load_dialect(tmp: Path):
@@ -56,6 +90,24 @@ def load_dialect(tmp: Path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def pack(mav, msg) -> bytes:
+    """Encode (and, with a key, sign: the timestamp never behind the wall clock, §8)."""
+    if mav.signing.sign_outgoing:
+        mav.signing.timestamp = max(mav.signing.timestamp, wall_ticks())
+    return msg.pack(mav)
+
+
+def parse(receiver: Receiver, parser, data: bytes) -> list:
+    """The messages of the frames ``receiver`` lets through (a malformed frame is dropped, §3)."""
+    out = []
+    for frame in receiver.frames(data):
+        try:
+            out.append(parser.decode(bytearray(frame)))
+        except Exception:  # noqa: BLE001 - a bad frame (CRC, length, unknown id) is dropped
+            pass
+    return out
 
 
 class Seeker:
@@ -83,19 +135,18 @@ class Seeker:
         self.keys = {"tick": f"{pre}/clock/tick", "done": f"{pre}/clock/done/{self.k}", "sup_done": f"{pre}/clock/done/0",
                      "request": f"{pre}/seeker/{self.k}/request", "cells": f"{pre}/seeker/{self.k}/cells",
                      "ack": f"{pre}/seeker/{self.k}/ack", "report": f"{pre}/report/{self.k}"}
-        # Bus: one packer (signing timestamps from the wall clock, §8), one parser per key (replay windows, §8).
+        # Bus: one packer (signing timestamps from the wall clock, §8); per key a Receiver (its replay
+        # window, §8) and a parser. pymavlink parses only what the Receiver let through: its own check
+        # would record a wrongly signed frame's timestamp before it checks the signature.
         self.bus_out = d.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION)
         self.bus_in = {}
         # Vehicle link: the same ids, wall-clock signing timestamps (§7, §8).
         self.veh_out = d.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPANION)
-        self.veh_in = d.MAVLink(None)
-        self.veh_in.robust_parsing = True
+        self.veh_in = (Receiver(self.key), d.MAVLink(None))
         if self.key is not None:
-            now = int((time.time() - SIGNING_EPOCH) * 100_000)
-            for mav, ts in ((self.bus_out, now), (self.veh_out, now)):
+            for mav in (self.bus_out, self.veh_out):
                 mav.signing.secret_key, mav.signing.sign_outgoing = self.key, True
-                mav.signing.link_id, mav.signing.timestamp = 0, ts
-            self.veh_in.signing.secret_key = self.key  # unsigned and wrongly signed frames are dropped
+                mav.signing.link_id, mav.signing.timestamp = 0, wall_ticks()
         self.inbox: queue.Queue = queue.Queue()
         self.parts: dict = {}
 
@@ -122,19 +173,12 @@ class Seeker:
         self.pubs[name].put(payload)
 
     def send_bus(self, name: str, msg) -> None:
-        self.publish(name, msg.pack(self.bus_out))
+        self.publish(name, pack(self.bus_out, msg))
 
     def bus_messages(self, key: str, frame: bytes) -> list:
-        parser = self.bus_in.get(key)
-        if parser is None:
-            parser = self.bus_in[key] = self.d.MAVLink(None)
-            parser.robust_parsing = True
-            if self.key is not None:
-                parser.signing.secret_key = self.key  # unsigned and wrongly signed frames are dropped
-        try:
-            return [m for m in parser.parse_buffer(frame) or [] if m.get_type() != "BAD_DATA"]
-        except Exception:  # noqa: BLE001 - a bad frame is dropped
-            return []
+        if key not in self.bus_in:
+            self.bus_in[key] = (Receiver(self.key), self.d.MAVLink(None))
+        return parse(*self.bus_in[key], frame)
 
     # -- vehicle ------------------------------------------------------------------------------
 
@@ -153,7 +197,7 @@ class Seeker:
                            and not acked.append(m), arm, "arming")
 
     def send_vehicle(self, msg) -> None:
-        self.sock.sendto(msg.pack(self.veh_out), self.vaddr)
+        self.sock.sendto(pack(self.veh_out, msg), self.vaddr)
 
     def vehicle_until(self, done, make, what: str, timeout_s: float = 30.0) -> None:
         """Send ``make()`` (again every 0.5 s) until a message from the vehicle satisfies ``done``."""
@@ -172,12 +216,8 @@ class Seeker:
                 data = self.sock.recv(65535)
             except socket.timeout:
                 continue
-            try:
-                msgs = self.veh_in.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001
-                continue
-            for m in msgs:
-                if m.get_type() == "BAD_DATA" or m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
+            for m in parse(*self.veh_in, data):
+                if m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
                     continue
                 self.on_vehicle(m)
                 if done(m):
@@ -302,7 +342,7 @@ class Seeker:
             xs = [c[0] for c in ch] + [0] * (WP_PER_FRAME - len(ch))
             ys = [c[1] for c in ch] + [0] * (WP_PER_FRAME - len(ch))
             self.send_bus("request", self.d.MAVLink_flysend_path_request_message(
-                self.k, k, eps, self.goal[0], self.goal[1], i, len(chunks), len(ch), xs, ys))
+                self.k, k, eps, self.goal[0], self.goal[1], i, len(chunks), len(ch), self.pos[0], self.pos[1], xs, ys))
 
     def run_steps(self) -> None:
         last = (-1, None)
