@@ -105,3 +105,26 @@ def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
     assert main(["conformance", "agent", *args]) == 2
     err = capsys.readouterr().err
     assert needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_seeker_whose_replay_state_takes_forged_timestamps_fails_the_forgery_check(tmp_path):
+    """pymavlink 2.4's order (the stream's timestamp recorded before the signature is compared): the
+    forged MAP_CELLS, stamped ahead, makes the supporter's honest cells after it look like replays."""
+    key = tmp_path / "key.hex"
+    key.write_text(os.urandom(32).hex())
+    broken = tmp_path / "timestamp_first.py"
+    broken.write_text(f"import hashlib, runpy, sys\nsys.argv = [{str(MINIMAL)!r}] + sys.argv[1:]\n"
+                      f"ns = runpy.run_path({str(MINIMAL)!r}, run_name='seeker')\n"
+                      "def signed_ok(self, f):\n"
+                      "    ts, stream = int.from_bytes(f[-12:-6], 'little'), (f[-13], f[5], f[6])\n"
+                      "    if not f[2] & 1 or ts <= self.last.get(stream, -1):\n"
+                      "        return False\n"
+                      "    self.last[stream] = ts\n"
+                      "    return hashlib.sha256(self.key + f[:-6]).digest()[:6] == f[-6:]\n"
+                      "ns['Receiver'].signed_ok = signed_ok\nsys.exit(ns['main'](sys.argv[1:]))\n")
+    rc, report, _, table = conformance(tmp_path, "--role", "seeker", "--signing-key-file", str(key),
+                                       "--cmd", f"{{python}} {broken} {{run_file}}")
+    assert rc == 1 and "agent.forgeries_ignored" in failed(report), table
+    assert failed(report) <= {"agent.forgeries_ignored", "agent.acks"}, table
+    detail = next(c for c in report["checks"] if c["name"] == "agent.forgeries_ignored")["detail"]
+    assert "went unacknowledged" in detail, detail

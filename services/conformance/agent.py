@@ -21,7 +21,7 @@ team, budget, b0, key file), ``{config}``, ``{framework}``, ``{budget_cells}``,
 
 For a seeker the played supporter's radio to it duplicates and delays map-cell
 frames and goes silent for two steps (protocol.faults), and with a key the
-checker also forges an unsigned FINISHED tick and a wrongly signed MAP_CELLS.
+checker also forges an unsigned FINISHED tick and a wrongly signed MAP_CELLS stamped 30 s ahead.
 """
 from __future__ import annotations
 
@@ -107,6 +107,26 @@ def check_agent_from_args(args: argparse.Namespace) -> Report:
                                     args.steps, args.signing_key_file, args.timeout, args.log))
 
 
+FORGED_AHEAD_S = 30.0
+"""The forged MAP_CELLS is stamped this far ahead of the wall clock: inside every receiver's 60 s
+bound, so a receiver that records a frame's timestamp before checking its signature then takes every
+honest frame of the next 30 s for a replay (and misses cells: agent.acks fails)."""
+
+
+def _now_ticks() -> int:
+    """The wall clock as a signing timestamp (10 us units since 2015-01-01)."""
+    from protocol.mavlink_link import SIGNING_EPOCH_UNIX_S
+    from protocol.signing import timestamp_from_seconds
+
+    return timestamp_from_seconds(max(0.0, time.time() - SIGNING_EPOCH_UNIX_S))
+
+
+def _recorded_signing(key: bytes | None, now: list[int]) -> SigningConfig | None:
+    """Signing for judging recorded frames: "now" is ``now[0]``, the time the recorder took the frame
+    (set before each feed), so the 60 s bounds apply as they did live, however long the run."""
+    return None if key is None else SigningConfig(key, 0, lambda: now[0])
+
+
 def _signing(key: bytes | None, link_id: int = 0) -> SigningConfig | None:
     """Bus signing as a flysend process signs (cmd_service): the monotonic clock shifted to the signing
     epoch, so timestamps are wall-clock-like and within every receiver's 60 s bounds."""
@@ -190,6 +210,8 @@ class _Seen:
     key: str
     frame: bytes
     state: str = "running"
+    at: int = 0
+    """When the recorder took it (a signing timestamp: within a step of its arrival)."""
 
 
 @dataclass
@@ -209,6 +231,8 @@ class _Run:
     """The checker's own forged frames (not the agent's)."""
     errors: list[str] = field(default_factory=list)
     radio: dict = field(default_factory=dict)
+    unacked: dict[int, int] = field(default_factory=dict)
+    """Seeker under test, milp: seq -> step of the map-cell messages it should have acknowledged and did not."""
     outage: tuple[int, int] = (4, 5)
 
     def add(self, name: str, passed: bool, detail: str, section: str, required: bool = True) -> None:
@@ -382,6 +406,7 @@ def _clock(run: _Run, router: ZenohBus, clock: ClockEndpoint, tap, proc: subproc
     if set(agents) - ready:
         raise ServiceError(f"no READY from {sorted(set(agents) - ready)}" + (f"; {'; '.join(run.errors)}"
                                                                               if run.errors else ""))
+    _drain(run, tap, 0)  # READY and whatever came before it, stamped now (not after the run)
     step = 0
     seekers = set(spec.seeker_ids)
     for step in range(opts.steps):
@@ -421,12 +446,14 @@ def _clock(run: _Run, router: ZenohBus, clock: ClockEndpoint, tap, proc: subproc
 
 
 def _drain(run: _Run, tap, step: int, state: str = "running") -> None:
+    at = _now_ticks()
     for key, frame in tap.drain():
-        run.seen.append(_Seen(step, key, frame, state))
+        run.seen.append(_Seen(step, key, frame, state, at))
 
 
 def _forge(run: _Run, bus: ZenohBus, step: int) -> None:
     """With a key: an unsigned FINISHED tick and a MAP_CELLS signed with another key, both to be ignored."""
+    from protocol.mavlink_link import SIGNING_EPOCH_UNIX_S, clock_signing
     from protocol.messages import StepTick
 
     spec = run.spec
@@ -435,7 +462,8 @@ def _forge(run: _Run, bus: ZenohBus, step: int) -> None:
         run.forged.add(f)
         bus.publish(keys.tick_key(spec.run_id), f)
     wrong = Codec(flysend, agent_sysid(SUPPORTER_AGENT), COMPANION_COMPID, cell_codec=spec.cell_codec(),
-                  signing=_signing(bytes(reversed(run.key))))
+                  signing=clock_signing(bytes(reversed(run.key)), time.time,
+                                        FORGED_AHEAD_S - SIGNING_EPOCH_UNIX_S))
     for sid in spec.seeker_ids if run.agent == SUPPORTER_AGENT else [run.agent]:
         msg = MapCells(sid, step, spec.b0, ((0, 0, 0),), FORGED_SEQ)
         for f in wrong.encode(msg):
@@ -467,6 +495,7 @@ def _decode(run: _Run) -> tuple[list[tuple[_Seen, Any]], dict[str, int], list[st
     rejected: dict[str, int] = defaultdict(int)
     want_type = {"cells": MapCells, "request": PathRequest, "ack": CellsAck, "done": StepDone}
     sysid = agent_sysid(run.agent)
+    now = [0]
     for s in run.seen:
         kind = own.get(s.key)
         if kind is None or s.frame in run.forged:
@@ -475,9 +504,10 @@ def _decode(run: _Run) -> tuple[list[tuple[_Seen, Any]], dict[str, int], list[st
             problems.append(f"{s.key}: frame from sysid {s.frame[5]} compid {s.frame[6]}, expected {sysid}/"
                             f"{COMPANION_COMPID}")
         dec = decoders.setdefault(s.key, Decoder(flysend, cell_codec=spec.cell_codec(), map_size=spec.map_size,
-                                                 signing=_signing(run.key),
+                                                 signing=_recorded_signing(run.key, now),
                                                  on_reject=lambda reason, frame: rejected.__setitem__(
                                                      reason, rejected[reason] + 1)))
+        now[0] = s.at
         for v in dec.feed(s.frame):
             if not isinstance(v, want_type[kind]):
                 problems.append(f"{s.key}: carries {type(v).__name__}, expected {want_type[kind].__name__}")
@@ -572,10 +602,13 @@ def _seeker_checks(run: _Run, values: list[tuple[_Seen, Any]], dones: list[tuple
             if not bad else "; ".join(bad[:4]), "4.1 (FLYSEND_PATH_REQUEST) and 5")
     # Acks: every map-cell message with cells that reached the seeker, acknowledged in time; no false ones.
     sent = {}
-    dec = Decoder(flysend, cell_codec=spec.cell_codec(), map_size=spec.map_size, signing=_signing(run.key))
+    now = [0]
+    dec = Decoder(flysend, cell_codec=spec.cell_codec(), map_size=spec.map_size,
+                  signing=_recorded_signing(run.key, now))
     cells_key = keys.cells_key(spec.run_id, sid)
     for s in run.seen:
         if s.key == cells_key:
+            now[0] = s.at
             for v in dec.feed(s.frame):
                 if isinstance(v, MapCells) and v.cells and v.seq not in sent:
                     sent[v.seq] = s.step
@@ -584,6 +617,7 @@ def _seeker_checks(run: _Run, values: list[tuple[_Seen, Any]], dones: list[tuple
         late = spec.sc.params.ack_timeout
         missing = [q for q, k in sent.items()
                    if k + late < run.finished_at and not any(_covers(a, q) and s.step <= k + late + 1 for s, a in acks)]
+        run.unacked = {q: sent[q] for q in missing}
         false = sorted({q for _, a in acks for q in [a.seq] + [(a.seq - 1 - i) % 65536 for i in range(32)
                         if a.bitmap >> i & 1] if q not in sent})
         run.add("agent.acks", not missing and not false and (acks or not sent),
@@ -610,11 +644,19 @@ def _forgeries(run: _Run, values: list[tuple[_Seen, Any]]) -> None:
     forged_acked = any(_covers(a, FORGED_SEQ) for a in acks)
     after = [k for k in run.ticks if run.forged_at is not None and k > run.forged_at]
     kept_on = all(run.dones.get(k, {}).get(run.agent) in _END for k in after)
-    run.add("agent.forgeries_ignored", not forged_acked and kept_on and bool(after),
-            f"at step {run.forged_at}: an unsigned FINISHED tick and a MAP_CELLS signed with another key; "
+    # A receiver that let the forged frame's timestamp (30 s ahead) into its replay state drops the
+    # honest map cells that follow: they go unacknowledged.
+    lost = sorted(q for q, k in run.unacked.items() if run.forged_at is not None and k >= run.forged_at)
+    ok = not forged_acked and kept_on and bool(after) and not lost
+    run.add("agent.forgeries_ignored", ok,
+            f"at step {run.forged_at}: an unsigned FINISHED tick and a MAP_CELLS signed with another key, "
+            f"stamped {FORGED_AHEAD_S:g} s ahead; "
             + ("the agent went on" + (" and acknowledged neither" if run.agent != SUPPORTER_AGENT else "")
-               if not forged_acked and kept_on else
-               ("it acknowledged the forged seq" if forged_acked else "it stopped")), "8 (signing)")
+               if ok else
+               "it acknowledged the forged seq" if forged_acked else "it stopped" if not kept_on else
+               f"the honest map cells after it went unacknowledged (seq {lost[:5]}): did the forged timestamp "
+               "enter the replay state before the signature was checked?" if lost else "it never got that far"),
+            "8 (signing)")
 
 
 def _supporter_checks(run: _Run, values: list[tuple[_Seen, Any]]) -> None:
