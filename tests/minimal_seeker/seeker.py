@@ -358,8 +358,14 @@ class Seeker:
                 if tick.state != RUNNING:
                     return self.report()
                 k = tick.step
-                if k <= last[0]:
-                    self.done(last[0], last[1])  # a repeated tick: a peer restarted
+                if k <= last[0]:  # a repeated tick: a peer restarted (§5)
+                    if k == last[0]:
+                        if last[1] == OK and request is not None:  # a supporter redoing step k needs them
+                            self.acked = (None, 0)
+                            self.send_ack()
+                            self.send_request(k, request)
+                            self.done(k, REQUESTED)
+                        self.done(*last)
                     continue
                 self.observe(k)
                 path = self.plan()
