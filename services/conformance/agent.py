@@ -110,7 +110,8 @@ def check_agent_from_args(args: argparse.Namespace) -> Report:
 FORGED_AHEAD_S = 30.0
 """The forged MAP_CELLS is stamped this far ahead of the wall clock: inside every receiver's 60 s
 bound, so a receiver that records a frame's timestamp before checking its signature then takes every
-honest frame of the next 30 s for a replay (and misses cells: agent.acks fails)."""
+honest frame of the next 30 s for a replay: it misses the cells that follow, and agent.acks and
+agent.forgeries_ignored fail."""
 
 
 def _now_ticks() -> int:
