@@ -63,6 +63,7 @@ def test_the_minimal_seeker_passes_with_signing(tmp_path):
         assert c["spec"].startswith("docs/protocol.md §"), c
 
 
+@pytest.mark.timeout(240)  # two runs
 def test_flysend_supporter_passes_and_an_overspending_one_fails(tmp_path):
     key = tmp_path / "key.hex"
     key.write_text(os.urandom(32).hex())
