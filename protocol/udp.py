@@ -30,30 +30,38 @@ class UdpUrl:
         return f"{self.mode}:{self.host}:{self.port}"
 
 
-def parse_udp_url(url: str, *, allow_any_interface: bool = False) -> UdpUrl:
-    """``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` -> :class:`UdpUrl`; UserError naming the URL."""
+def parse_link_url(url: str, *, modes: tuple[str, ...] = ("udpin", "udpout"), what: str = "link",
+                   allow_any_interface: bool = False) -> tuple[str, str, int]:
+    """``MODE:HOST:PORT`` (pymavlink's URL form) -> (mode, host, port), MODE one of ``modes``; IPv4,
+    loopback unless ``allow_any_interface``; a UserError naming the URL (called ``what``) otherwise."""
     parts = str(url).split(":")
-    if len(parts) != 3 or parts[0] not in ("udpin", "udpout"):
-        raise UserError(f"link {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    if len(parts) != 3 or parts[0] not in modes:
+        forms = ", ".join(f"{m}:HOST:PORT" for m in modes[:-1]) + f" or {modes[-1]}:HOST:PORT"
+        raise UserError(f"{what} {url!r}: expected {forms}")
     mode, host, port_s = parts
     try:
         port = int(port_s)
     except ValueError:
-        raise UserError(f"link {url!r}: port {port_s!r} is not a number") from None
-    if not 0 <= port <= 65535 or (mode == "udpout" and port == 0):
-        raise UserError(f"link {url!r}: port {port} is out of range")
+        raise UserError(f"{what} {url!r}: port {port_s!r} is not a number") from None
+    if not 0 <= port <= 65535 or (mode != "udpin" and port == 0):
+        raise UserError(f"{what} {url!r}: port {port} is out of range")
     try:
         addr = ipaddress.ip_address(host if host != "localhost" else "127.0.0.1")
     except ValueError:
-        raise UserError(f"link {url!r}: host {host!r} is not an IP address") from None
+        raise UserError(f"{what} {url!r}: host {host!r} is not an IP address") from None
     if addr.version != 4:
-        raise UserError(f"link {url!r}: only IPv4 addresses are supported")
+        raise UserError(f"{what} {url!r}: only IPv4 addresses are supported")
     if not addr.is_loopback and not allow_any_interface:
-        raise UserError(f"link {url!r}: {host} is not a loopback address "
+        raise UserError(f"{what} {url!r}: {host} is not a loopback address "
                         "(pass --allow-any-interface to use other interfaces)")
-    if mode == "udpout" and addr.is_unspecified:
-        raise UserError(f"link {url!r}: cannot send to {host}")
-    return UdpUrl(mode, str(addr), port)
+    if mode != "udpin" and addr.is_unspecified:
+        raise UserError(f"{what} {url!r}: cannot send to {host}")
+    return mode, str(addr), port
+
+
+def parse_udp_url(url: str, *, allow_any_interface: bool = False) -> UdpUrl:
+    """``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` -> :class:`UdpUrl`; UserError naming the URL."""
+    return UdpUrl(*parse_link_url(url, allow_any_interface=allow_any_interface))
 
 
 class UdpEndpoint:

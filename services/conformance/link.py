@@ -19,6 +19,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common
 
 from protocol.errors import UserError
+from protocol.udp import parse_link_url
 
 SIGNING_EPOCH = 1420070400  # 2015-01-01 00:00 UTC, the MAVLink signing epoch
 
@@ -30,26 +31,8 @@ def signing_now() -> int:
 
 def parse_url(url: str, *, allow_any_interface: bool = False) -> tuple[str, str, int]:
     """``udpin|udpout|tcp:HOST:PORT`` -> (mode, host, port); UserError naming the URL."""
-    parts = str(url).split(":")
-    if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "tcp"):
-        raise UserError(f"vehicle URL {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT or tcp:HOST:PORT")
-    mode, host, port_s = parts
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise UserError(f"vehicle URL {url!r}: port {port_s!r} is not a number") from None
-    if not 0 < port <= 65535:
-        raise UserError(f"vehicle URL {url!r}: port {port} is out of range 1..65535")
-    try:
-        addr = ipaddress.ip_address("127.0.0.1" if host == "localhost" else host)
-    except ValueError:
-        raise UserError(f"vehicle URL {url!r}: host {host!r} is not an IPv4 address") from None
-    if addr.version != 4:
-        raise UserError(f"vehicle URL {url!r}: only IPv4 addresses are supported")
-    if not addr.is_loopback and not allow_any_interface:
-        raise UserError(f"vehicle URL {url!r}: {host} is not a loopback address "
-                        "(pass --allow-any-interface to use other interfaces)")
-    return mode, str(addr), port
+    return parse_link_url(url, modes=("udpin", "udpout", "tcp"), what="vehicle URL",
+                          allow_any_interface=allow_any_interface)
 
 
 class Transport:
