@@ -102,6 +102,9 @@ class ZenohBus(Bus):
         # token key per subscription grew each process by ~2.8 MB per run of 21 sessions (see
         # docs/security.md, "Memory over many runs"). Reused ids keep the set of keys bounded.
         self._free_token_ids: list[int] = []
+        self.reuse_token_ids = True
+        """False: a fresh id per subscription, as before (``flysend bench-load --fresh-token-ids``
+        shows the growth that caused)."""
         self._token_ids: dict[Subscription, int] = {}
         self._closed = False
         _OPEN.add(self)
@@ -171,7 +174,8 @@ class ZenohBus(Bus):
                 raise BusClosed("subscribe on a closed ZenohBus")
             entries = []
             # One id for all expressions of this subscription: it counts once.
-            n = heapq.heappop(self._free_token_ids) if self._free_token_ids else next(self._token_seq)
+            reuse = self._free_token_ids and self.reuse_token_ids
+            n = heapq.heappop(self._free_token_ids) if reuse else next(self._token_seq)
             self._token_ids[sub] = n
             token_id = f"{self._token_base}-{n}"
             for i, expr in enumerate(sub.keyexprs):

@@ -15,7 +15,7 @@ def cmd_bench_load(args: argparse.Namespace) -> int:
     sc = load_config(cfg)
     deadline = time.monotonic() + 60.0 * args.minutes
     modes = {"lockstep": [None], "realtime": [args.rate], "both": [None, args.rate]}[args.mode]
-    buses = open_buses(1 + len(sc.team.seekers))
+    buses = open_buses(1 + len(sc.team.seekers), reuse_token_ids=not args.fresh_token_ids)
     try:
         return _soak(args, sc, out, buses, modes, deadline)
     finally:
@@ -35,6 +35,11 @@ def register(sub) -> None:
     p.add_argument("--minutes", type=float, default=10.0, help="soak duration (default: %(default)s)")
     p.add_argument("--runs", type=int, default=0, help="run this many trials instead of soaking for --minutes")
     p.add_argument("--max-steps", type=int, default=None, help="cap each run's steps")
+    p.add_argument("--warmup", type=int, default=None,
+                   help="runs before memory growth is judged (default: a quarter of the runs)")
+    p.add_argument("--fresh-token-ids", action="store_true",
+                   help="a fresh liveliness token key per subscription, as before issue 14 "
+                        "(shows the memory growth that caused; docs/security.md)")
     p.add_argument("--seed", type=int, default=0, help="terrain and team seed (default: %(default)s)")
     p.add_argument("--out", default="out/load", help="output directory (default: %(default)s)")
     p.set_defaults(func=cmd_bench_load)

@@ -10,7 +10,8 @@ memory is sampled after every run, so a leak shows as a slope.
 It reports, per mode: runs, steps, step time (lockstep: how long a step takes;
 free-running: the jitter of the ticks against their schedule, and overruns),
 missed steps (a step some agent did not report — 0 expected), and memory
-(first, last, max RSS). Not part of CI; ``tests/test_load.py`` runs a short
+(RSS after each run, once garbage is collected and free pages returned: first, after
+the warm-up, last, max, and the slope per run after the warm-up). Not part of CI; ``tests/test_load.py`` runs a short
 version.
 """
 from __future__ import annotations
@@ -37,6 +38,22 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def settled_rss_mb() -> float:
+    """RSS once Python's garbage is collected and glibc has returned its free pages (``malloc_trim``).
+
+    What is left is memory something still holds: a soak compares these, so that the
+    allocator's free lists (which come and go with the load) do not read as a leak."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the raw RSS
+        pass
+    return rss_mb()
+
+
 def make_world(out: Path, size: int, seekers: int, n_h: int, seed: int) -> Path:
     """A size×size terrain (the generator of configs/maps) and a config with ``seekers`` seekers."""
     from sim_vehicles.mapio import GridMap, save_map
@@ -60,7 +77,7 @@ def make_world(out: Path, size: int, seekers: int, n_h: int, seed: int) -> Path:
     return path
 
 
-def open_buses(n_agents: int) -> list:
+def open_buses(n_agents: int, *, reuse_token_ids: bool = True) -> list:
     """One Zenoh session for the clock (listening) and one per agent, meshed by gossip on loopback.
 
     Opened once for the whole soak, as long-running agents would: the runs
@@ -74,6 +91,8 @@ def open_buses(n_agents: int) -> list:
     for _ in range(n_agents):
         buses.append(ZenohBus(ZenohEndpoint(mode="peer", listen=("tcp/127.0.0.1:0",),
                                             connect=(f"tcp/127.0.0.1:{port}",), gossip=True)))
+    for b in buses:
+        b.reuse_token_ids = reuse_token_ids
     return buses
 
 
@@ -144,13 +163,15 @@ def run_once(sc, team, trial: int, framework: str, budget: int, rate_hz: float |
     out = {"trial": trial, "mode": "free-running" if rate_hz else "lockstep", "steps": steps,
            "wall_s": round(wall, 3), "step_ms_mean": round(1000 * wall / max(steps, 1), 2),
            "all_reached": res.all_reached, "missed_steps": len(errors), "errors": [str(e)[:200] for e in errors],
-           "rss_mb": round(rss_mb(), 1)}
+           "rss_mb": round(settled_rss_mb(), 1)}
     if "timing" in res.extra:
         out["timing"] = res.extra["timing"]
     return out
 
 
-def summarize(runs: list[dict]) -> dict:
+def summarize(runs: list[dict], warmup: int | None = None) -> dict:
+    """Per mode: runs, steps, missed steps, step time; memory: RSS after the ``warmup`` first runs
+    (default: a quarter of them, at least one) against the last, and the slope in between."""
     rss = [r["rss_mb"] for r in runs]
     modes = {}
     for mode in ("lockstep", "free-running"):
@@ -167,12 +188,14 @@ def summarize(runs: list[dict]) -> dict:
         modes[mode] = m
     mem = {}
     if rss:
-        # The first run warms the allocator, caches and lazy imports: judge the
-        # growth from the second sample on (a leak shows as a steady slope).
-        base = rss[1] if len(rss) > 1 else rss[0]
-        slope = float(np.polyfit(range(len(rss) - 1), rss[1:], 1)[0]) if len(rss) > 2 else 0.0
-        mem = {"first": rss[0], "after_warmup": base, "last": rss[-1], "max": max(rss),
-               "growth_after_warmup": round(rss[-1] - base, 1), "mb_per_run_after_warmup": round(slope, 2)}
+        # The first runs warm the allocator, caches, lazy imports and Zenoh's shared-memory pools
+        # (measured: ~60 runs of 10 steps at 128x128 with 21 sessions before RSS levels off): judge
+        # the growth from the end of the warm-up on (a leak shows as a steady slope).
+        w = min(max(1, len(rss) // 4) if warmup is None else warmup, len(rss) - 1) if len(rss) > 1 else 0
+        tail = rss[w:]
+        slope = float(np.polyfit(range(len(tail)), tail, 1)[0]) if len(tail) > 2 else 0.0
+        mem = {"first": rss[0], "warmup_runs": w, "after_warmup": rss[w], "last": rss[-1], "max": max(rss),
+               "growth_after_warmup": round(rss[-1] - rss[w], 1), "mb_per_run_after_warmup": round(slope, 3)}
     return {"modes": modes, "rss_mb": mem}
 
 
@@ -197,7 +220,7 @@ def _soak(args, sc, out: Path, buses, modes, deadline) -> int:
             break
     summary = {"size": args.size, "seekers": args.seekers, "framework": args.framework,
                "budget_cells": args.budget_cells, "rate_hz": args.rate, "minutes": args.minutes,
-               **summarize(runs), "runs": runs}
+               **summarize(runs, args.warmup), "runs": runs}
     out.mkdir(parents=True, exist_ok=True)
     (out / "load.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
