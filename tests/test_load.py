@@ -57,18 +57,18 @@ def test_the_documented_soak_commands(tmp_path):
                                                 ["python", "bench/bench_zenoh_keys.py"]]
     (tmp_path / "bench").symlink_to(ROOT / "bench")
     # 1. 21 long-lived Zenoh sessions serving run after run: RSS (garbage collected, free pages returned)
-    #    stays flat after the warm-up. Measured: +1.2 MB over 30 runs; 3.3 MB per run before the fix.
+    #    stays flat after the warm-up. Measured: +0.6 MB over the last 23 runs (0.04 MB per run).
     _run(lines[0], tmp_path)
     flat = json.loads((tmp_path / "out" / "soak" / "load.json").read_text())
     assert flat["modes"]["lockstep"]["missed_steps"] == 0
     mem = flat["rss_mb"]
-    assert mem["growth_after_warmup"] < 15 and mem["mb_per_run_after_warmup"] < 0.5, mem
+    assert mem["growth_after_warmup"] < 10 and mem["mb_per_run_after_warmup"] < 0.5, mem
     # 2. The same soak with a fresh token key per subscription (the code before the fix): the check above
-    #    would have failed (measured: 3.3 MB per run).
+    #    would have failed (measured: 3.0 MB per run, +24.6 MB over the last 9 runs).
     _run(lines[1], tmp_path)
     fresh = json.loads((tmp_path / "out" / "soak-fresh" / "load.json").read_text())["rss_mb"]
-    assert fresh["mb_per_run_after_warmup"] > 1.0 and fresh["growth_after_warmup"] > 15, fresh
+    assert fresh["mb_per_run_after_warmup"] > 1.0 and fresh["growth_after_warmup"] > 10, fresh
     # 3. The cause is Zenoh's: with no flysend code, sessions that declare and undeclare the same keys stay
-    #    flat; fresh keys grow for as long as it runs (measured with eclipse-zenoh 1.10.2: +61 MB in 34 cycles).
+    #    flat; fresh keys grow for as long as it runs (eclipse-zenoh 1.10.2: +0.2 MB against +35.7 MB in 19 cycles).
     out = json.loads(_run(lines[2], tmp_path).strip().splitlines()[-1])
     assert out["same"]["growth_mb"] < 10 and out["fresh"]["growth_mb"] > 20, out
