@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from services.commands.cli import main
 
 
@@ -51,6 +53,7 @@ def _run(line: str, cwd: Path) -> str:
     return proc.stdout
 
 
+@pytest.mark.timeout(900)
 def test_the_documented_soak_commands(tmp_path):
     lines = soak_commands()
     assert [ln.split()[:2] for ln in lines] == [["flysend", "bench-load"], ["flysend", "bench-load"],
@@ -63,6 +66,8 @@ def test_the_documented_soak_commands(tmp_path):
     assert flat["modes"]["lockstep"]["missed_steps"] == 0
     mem = flat["rss_mb"]
     assert mem["growth_after_warmup"] < 10 and mem["mb_per_run_after_warmup"] < 0.5, mem
+    objects = [r["py_objects"] for r in flat["runs"][mem["warmup_runs"]:]]
+    assert max(objects) - min(objects) < 1000, objects  # nothing piles up in Python either
     # 2. The same soak with a fresh token key per subscription (the code before the fix): the check above
     #    would have failed (measured: 3.0 MB per run, +24.6 MB over the last 9 runs).
     _run(lines[1], tmp_path)

@@ -163,7 +163,7 @@ def run_once(sc, team, trial: int, framework: str, budget: int, rate_hz: float |
     out = {"trial": trial, "mode": "free-running" if rate_hz else "lockstep", "steps": steps,
            "wall_s": round(wall, 3), "step_ms_mean": round(1000 * wall / max(steps, 1), 2),
            "all_reached": res.all_reached, "missed_steps": len(errors), "errors": [str(e)[:200] for e in errors],
-           "rss_mb": round(settled_rss_mb(), 1)}
+           "rss_mb": round(settled_rss_mb(), 1), "py_objects": len(__import__("gc").get_objects())}
     if "timing" in res.extra:
         out["timing"] = res.extra["timing"]
     return out
