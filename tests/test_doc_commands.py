@@ -52,6 +52,12 @@ RUN_ELSEWHERE = {
     "python -c \"from pymavlink import mavutil; print(mavutil.mavlink_connection('out/tb3/run.tlog', "
     "dialect='flysend').recv_match(type='FLYSEND_MAP_CELLS'))\"": "tests/test_readme_ecosystem.py",
     "mavproxy.py --master=udpin:127.0.0.1:${GCS_PORT:-14550} --dialect=flysend": "tests/test_readme_ecosystem.py",
+    # security.md's soak: flat after the warm-up, growing with the old token ids, and the cause in pure Zenoh
+    "flysend bench-load --size 32 --seekers 20 --n-h 5 --budget-cells 9 --mode lockstep --runs 30 --max-steps 2 "
+    "--out out/soak": "tests/test_load.py",
+    "flysend bench-load --size 32 --seekers 20 --n-h 5 --budget-cells 9 --mode lockstep --runs 12 --max-steps 2 "
+    "--fresh-token-ids --out out/soak-fresh": "tests/test_load.py",
+    "python bench/bench_zenoh_keys.py --sessions 21 --cycles 25": "tests/test_load.py",
 }
 
 # Run by this file: command -> what its output must show (run in a fresh directory, so nothing it
@@ -62,10 +68,6 @@ RUN_HERE = {
     "python -m protocol.certs certs/ --seekers 3 --router-host zenoh --router-host 192.0.2.10":
         ("ls certs", r"ca\.pem"),
     "python -m protocol.certs out/certs --seekers 3 --router-host zenoh": ("ls out/certs", r"router"),
-    "flysend bench-load --size 32 --seekers 3 --n-h 5 --budget-cells 9 --mode lockstep --runs 120 --max-steps 10 "
-    "--out out/soak": (  # security.md's claim: resident memory flat after warm-up (under 0.25 MB a run)
-        "python -c \"import json; r = json.load(open('out/soak/load.json'))['rss_mb']; "
-        "assert r['mb_per_run_after_warmup'] < 0.25, r; print(r)\"", r"after_warmup"),
     "python -m protocol.zenoh_security acl --run-id run --seekers 3 -o acl.json":
         ("python -c \"import json; print(sorted(json.load(open('acl.json'))))\"", r"\["),
 }
