@@ -11,8 +11,8 @@ It reports, per mode: runs, steps, step time (lockstep: how long a step takes;
 free-running: the jitter of the ticks against their schedule, and overruns),
 missed steps (a step some agent did not report — 0 expected), and memory
 (RSS after each run, once garbage is collected and free pages returned: first, after
-the warm-up, last, max, and the slope per run after the warm-up). Not part of CI; ``tests/test_load.py`` runs a short
-version.
+the warm-up, last, max, and the slope per run after the warm-up). Not part of CI;
+``tests/test_load.py`` runs short versions (and docs/security.md's soak).
 """
 from __future__ import annotations
 
