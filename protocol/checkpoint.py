@@ -9,14 +9,14 @@ each simulated vehicle after every change of its state (before it answers).
 A file is a pickle of ``{"format", "name", "state"}`` written to a temporary
 file in the same directory and renamed over the old one (``os.replace``), so a
 process killed mid-write leaves the previous checkpoint intact (the kernel's page
-cache holds what a killed process wrote). Checkpoints are not fsynced by default:
-only the supervisor of the live run ever reads one (a restart within the run), and
-a new run clears the directory, so a checkpoint that survived a power loss or a
-kernel crash would have no reader. ``FLYSEND_CHECKPOINT_FSYNC=1`` fsyncs the file
-before the rename and the directory after it (the previous checkpoint or the new
-one survives a crash of the machine, whole); it costs a lockstep step ~4 fsyncs
-on its critical path (measured: a 3 kB save 7.4 ms median with fsync on this
-machine's ext4, against ~0.1 ms without; README, Performance).
+cache holds what a killed process wrote). Checkpoints are fsynced by default: the
+file before the rename and the directory after it, so the previous checkpoint or
+the new one survives a crash of the machine, whole (secure by default: the safe
+option is on). Today only a restart within the live run reads one, so
+``FLYSEND_CHECKPOINT_FSYNC=0`` (no fsync) loses nothing a reader would see; it
+saves a lockstep step ~4 fsyncs on its critical path (measured: a 3 kB save 7.4 ms
+median with fsync on this machine's ext4, against ~0.1 ms without; a whole
+``flysend launch`` of the paper's team 2.2 s against 1.95 s; README, Performance).
 Pickles are trusted input here — the files are written by the run's own
 processes into its own output directory.
 """
@@ -35,8 +35,8 @@ STATE_DIR_ENV = "FLYSEND_STATE_DIR"
 RESUME_ENV = "FLYSEND_RESUME"
 """Set to 1 in the environment of a restarted process: load the checkpoint first."""
 FSYNC_ENV = "FLYSEND_CHECKPOINT_FSYNC"
-FSYNC = os.environ.get(FSYNC_ENV, "0") not in ("", "0")
-"""Checkpoints are fsynced (file, then directory) when ``$FLYSEND_CHECKPOINT_FSYNC`` is 1."""
+FSYNC = os.environ.get(FSYNC_ENV, "1") != "0"
+"""Checkpoints are fsynced (file, then directory) unless ``$FLYSEND_CHECKPOINT_FSYNC`` is 0."""
 FORMAT = 1
 VEHICLE_RESUMED_TEXT = "flysend: resumed"
 """A restarted vehicle's STATUSTEXT starts with this (its service reports it to the clock)."""

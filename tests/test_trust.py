@@ -316,10 +316,10 @@ def test_a_checkpoint_is_fsynced_before_and_after_its_rename(tmp_path, monkeypat
 
     monkeypatch.setattr(os, "fsync", fsync)
     monkeypatch.setattr(os, "replace", replace)
-    monkeypatch.setattr(checkpoint, "FSYNC", True)  # FLYSEND_CHECKPOINT_FSYNC=1
+    monkeypatch.setattr(checkpoint, "FSYNC", True)  # the default
     checkpoint.Checkpoint(tmp_path / "state", "supporter").save({"x": 1})
     assert events == ["fsync-file", "rename", "fsync-dir"]
-    # By default (no reader of a checkpoint outlives the run) the rename alone: no fsync.
+    # FLYSEND_CHECKPOINT_FSYNC=0: the rename alone (atomic against a killed process, not a power cut).
     events.clear()
     monkeypatch.setattr(checkpoint, "FSYNC", False)
     checkpoint.Checkpoint(tmp_path / "state", "supporter").save({"x": 2})
@@ -327,13 +327,13 @@ def test_a_checkpoint_is_fsynced_before_and_after_its_rename(tmp_path, monkeypat
     assert checkpoint.Checkpoint(tmp_path / "state", "supporter").load() == {"x": 2}
 
 
-def test_checkpoint_fsync_is_off_unless_asked_for():
+def test_checkpoint_fsync_is_on_unless_turned_off():
     import subprocess
     import sys
 
     code = "from protocol import checkpoint; print(checkpoint.FSYNC)"
     env = {k: v for k, v in os.environ.items() if k != "FLYSEND_CHECKPOINT_FSYNC"}
-    for value, want in ((None, "False"), ("0", "False"), ("1", "True")):
+    for value, want in ((None, "True"), ("0", "False"), ("1", "True")):
         e = env if value is None else {**env, "FLYSEND_CHECKPOINT_FSYNC": value}
         out = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, check=True,
                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
