@@ -173,14 +173,9 @@ def allocate_bandwidth(
     """
     e, d, m = _check_inputs(epsilons, informative_counts, min_cells)
     r = e.shape[0]
-    b_real = float(budget_cells)
-    if not math.isfinite(b_real):
-        raise ValueError(f"budget_cells must be finite, got {budget_cells!r}")
-    if b_real < 0:
-        raise ValueError(f"budget_cells must be >= 0, got {budget_cells!r}")
+    budget = _whole_budget("budget_cells", budget_cells)
     if r == 0:
         return []
-    budget = math.floor(b_real + _TOL)
 
     lo = _lower_bounds(m, d, budget)
     cap = int(min(budget, d.sum()))
@@ -198,6 +193,16 @@ def allocate_bandwidth(
     b = np.round(x)
     _check_canonical(b, x, cost, lo, d, cap)
     return [int(v) for v in b]
+
+
+def _whole_budget(name: str, value) -> int:
+    """A budget as a whole number: finite, >= 0, rounded down (within HiGHS's tolerance)."""
+    b = float(value)
+    if not math.isfinite(b):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if b < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return math.floor(b + _TOL)
 
 
 def _check_inputs(epsilons, informative_counts, min_cells) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -244,14 +249,9 @@ def allocate_bits(
     w = _as_vector("cell_bits", cell_bits, r)
     if np.any(w != np.round(w)) or np.any(w < 1):
         raise ValueError(f"cell_bits must be positive integers, got {w.tolist()}")
-    b_real = float(budget_bits)
-    if not math.isfinite(b_real):
-        raise ValueError(f"budget_bits must be finite, got {budget_bits!r}")
-    if b_real < 0:
-        raise ValueError(f"budget_bits must be >= 0, got {budget_bits!r}")
+    budget = _whole_budget("budget_bits", budget_bits)
     if r == 0:
         return []
-    budget = math.floor(b_real + _TOL)
     if np.all(w == w[0]):
         return allocate_bandwidth(e, d, budget // int(w[0]), m)
     lo = np.minimum(np.ceil(m - _TOL), d)
