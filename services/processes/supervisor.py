@@ -248,14 +248,18 @@ class Supervisor:
             return fs.spawn(spec.argv, env, spec.name)
         except ForkServerError as exc:
             self.fork_server = None
-            with self._lock:
-                try:
-                    self._err.write(f"flysend launch: the fork server failed ({exc}); starting the processes "
-                                    f"as new interpreters\n")
-                    self._err.flush()
-                except (OSError, ValueError):
-                    pass
+            self._note(f"the fork server failed ({exc}); starting the processes as new interpreters")
             return None
+
+    def _note(self, text: str) -> None:
+        """One ``flysend launch: ...`` line on our stderr, between the children's lines; a closed
+        stderr loses the line, never the run."""
+        with self._lock:
+            try:
+                self._err.write(f"flysend launch: {text}\n")
+                self._err.flush()
+            except (OSError, ValueError):
+                pass
 
     def _await_ready(self, child: _Child, limit: float) -> None:
         while not child.ready.is_set():
@@ -344,12 +348,7 @@ class Supervisor:
             t.join(timeout=2.0)
         with self._lock:
             child.log.close()
-            try:
-                self._err.write(f"flysend launch: {child.name} {status}; restarting it "
-                                f"({attempt} of {self.max_restarts})\n")
-                self._err.flush()
-            except (OSError, ValueError):
-                pass
+        self._note(f"{child.name} {status}; restarting it ({attempt} of {self.max_restarts})")
         self.restarts.append({"process": child.name, "status": status, "attempt": attempt})
         self._retired.append(child)
         try:
