@@ -37,7 +37,6 @@ child that forks must set its own death signal.
 """
 from __future__ import annotations
 
-import ctypes
 import os
 import queue
 import re
@@ -51,24 +50,16 @@ from pathlib import Path
 from typing import IO
 
 from services.processes.launch_plan import ProcessSpec, child_env
+from services.processes.zygote import ForkServerError, die_with_parent
 
 EXIT_WATCHDOG = 124
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
 DEFAULT_READY_TIMEOUT_S = 60.0
 
-_PR_SET_PDEATHSIG = 1
-try:  # resolved before any fork: the child only calls it
-    _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
-except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
-    _prctl = None
-
 
 def _child_setup(parent_pid: int):
     def setup() -> None:  # runs in the child between fork and exec
-        if _prctl is not None:
-            _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-        if os.getppid() != parent_pid:  # the launcher died before prctl: nothing would kill us
-            os._exit(1)
+        die_with_parent(parent_pid)
 
     return setup
 
@@ -242,8 +233,6 @@ class Supervisor:
         fs = self.fork_server
         if fs is None or not fs.accepts(spec.argv):
             return None
-        from services.processes.zygote import ForkServerError
-
         try:
             return fs.spawn(spec.argv, env, spec.name)
         except ForkServerError as exc:

@@ -46,7 +46,7 @@ CLI = ("-m",)
 
 _MAX_PACKET = 1 << 20
 _PR_SET_PDEATHSIG = 1
-try:
+try:  # resolved before any fork: the child only calls it
     _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
 except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
     _prctl = None
@@ -80,7 +80,10 @@ class ForkServerError(OSError):
     """The zygote could not start a process (or is gone)."""
 
 
-def _die_with_parent(parent_pid: int) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """In a new child (after fork, before anything else): SIGKILL when ``parent_pid`` dies
+    (PR_SET_PDEATHSIG), or exit now if it already has. Used by the zygote's children and, in its
+    ``preexec_fn``, by every process the supervisor execs."""
     if _prctl is not None:
         _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
     if os.getppid() != parent_pid:  # the parent died before prctl: nothing would kill us
@@ -128,7 +131,7 @@ def _run_child(module: str, argv: list[str], env: Mapping[str, str], out_fd: int
             os.setpgid(0, 0)
         except OSError:
             pass
-        _die_with_parent(zygote_pid)
+        die_with_parent(zygote_pid)
         signal.set_wakeup_fd(-1)
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -471,7 +474,7 @@ class ForkServer:
 
 def _setup_zygote(parent_pid: int):
     def setup() -> None:  # between fork and exec of the zygote
-        _die_with_parent(parent_pid)
+        die_with_parent(parent_pid)
 
     return setup
 
