@@ -135,12 +135,7 @@ def serves(path: Sequence[Cell], chi: Sequence[Cell], n_h: int) -> bool:
     if not path:
         return False
     half = n_h // 2
-    xs = [c[0] for c in path]
-    ys = [c[1] for c in path]
-    for qx, qy in chi:
-        if not any(abs(qx - x) <= half and abs(qy - y) <= half for x, y in zip(xs, ys)):
-            return False
-    return True
+    return all(any(abs(qx - x) <= half and abs(qy - y) <= half for x, y in path) for qx, qy in chi)
 
 
 EXPLORATION_CASES = ("default", "keep", "new")
@@ -160,7 +155,6 @@ class ExplorationState:
     n_h: int
     lambda1: float
     mode: str = "default"
-    chi_prev: tuple[Cell, ...] = ()
     sid_prev: int | None = None
     cases: dict[str, int] = field(default_factory=lambda: dict.fromkeys(EXPLORATION_CASES, 0))
     queue: list[Cell] = field(default_factory=list)
@@ -211,7 +205,6 @@ class ExplorationState:
             case = "new"
             self.queue = exploration_path(p_h, chi_star)
             self.mode = "explore"
-        self.chi_prev = tuple(chi_star)
         self.sid_prev = sid
         self.cases[case] += 1
         return case

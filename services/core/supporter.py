@@ -16,9 +16,10 @@ import numpy as np
 
 from protocol.messages import Cell, CellValue, MapCells, PathRequest, SensorPatch
 from services.core.allocation import allocate_bandwidth
-from services.core.exploration import ExplorationState, select_waypoints, unexplored_waypoints
+from services.core.exploration import EXPLORATION_CASES, ExplorationState, select_waypoints, unexplored_waypoints
 from services.core.params import Params
-from services.core.voi import informative_mask, region_of_interest, select_cells, transfer_map, value_of_information
+from services.core.voi import (explored_waypoints, informative_mask, region_of_interest, select_cells, transfer_map,
+                               value_of_information)
 
 EXPLORATIONS = ("default", "utility")
 POLICIES = ("none", "fi", "milp")
@@ -225,7 +226,7 @@ class Supporter:
             if self.reliable:
                 self._expire(sid, step)
             # Upsilon^s: the way-points the supporter has explored (footnote of eq. 13)
-            upsilon = [q for q in req.waypoints if self.known[q[1], q[0]]]
+            upsilon = explored_waypoints(req.waypoints, self.known)
             roi = region_of_interest(self.shape, upsilon, p.alpha, p.beta, p.sigma, p.roi_weight_order)
             holds = self.sent[sid]
             if p.seeker_knowledge:
@@ -321,5 +322,5 @@ def run_accounting(policy: str, exploration: str, n_h: int, n_seekers: int, step
     cells = paper_cells(policy, n_h, n_seekers, steps, cells_sent)
     out: dict = {"cells_sent_paper": cells, "bits_sent_paper": cells * b0}
     if exploration == "utility" and policy != "none" and cases is not None:
-        out["exploration"] = {k: int(cases.get(k, 0)) for k in ("default", "keep", "new")}
+        out["exploration"] = {k: int(cases.get(k, 0)) for k in EXPLORATION_CASES}
     return out
