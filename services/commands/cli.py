@@ -56,6 +56,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "log": ("protocol.logcli", "inspect, recover and export wire logs (MCAP)"),
 }
 HIDDEN_COMMANDS = {"plan": "services.commands.cmd_launch"}
+"""Sub-commands that --help does not list (debugging), by module."""
 EARLY_FORK_SERVER = {"launch", "demo"}
 """Commands that fork their processes from a fork server (services/processes/zygote.py), started first."""
 FORK_SERVER_PRELOAD = (
@@ -73,7 +74,6 @@ FORK_SERVER_PRELOAD = (
 )
 """What the fork server of a launch imports before forking: everything the clock, a service or a
 vehicle imports at its start (none of it starts a thread or opens a session on import)."""
-"""Sub-commands that --help does not list (debugging), by module."""
 
 
 class OneLineParser(argparse.ArgumentParser):

@@ -37,6 +37,7 @@ child that forks must set its own death signal.
 """
 from __future__ import annotations
 
+import functools
 import os
 import queue
 import re
@@ -56,12 +57,6 @@ EXIT_WATCHDOG = 124
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
 DEFAULT_READY_TIMEOUT_S = 60.0
 
-
-def _child_setup(parent_pid: int):
-    def setup() -> None:  # runs in the child between fork and exec
-        die_with_parent(parent_pid)
-
-    return setup
 
 
 def describe_status(rc: int) -> str:
@@ -211,7 +206,7 @@ class Supervisor:
                 proc = subprocess.Popen(
                     spec.argv, env=env, stdin=subprocess.DEVNULL,
                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, process_group=0,
-                    preexec_fn=_child_setup(os.getpid()),
+                    preexec_fn=functools.partial(die_with_parent, os.getpid()),  # between fork and exec
                 )
         except BaseException:
             log.close()

@@ -30,6 +30,7 @@ Protocol (one ``SOCK_SEQPACKET`` socketpair, a JSON document per packet):
 from __future__ import annotations
 
 import ctypes
+import functools
 import io
 import json
 import os
@@ -367,7 +368,7 @@ class ForkServer:
                  *preload, "--title-room=" + " " * TITLE_ROOM],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, process_group=0,
                 env=dict(os.environ if environ is None else environ),
-                preexec_fn=_setup_zygote(os.getpid()))
+                preexec_fn=functools.partial(die_with_parent, os.getpid()))
         except BaseException:
             ours.close()
             raise
@@ -470,13 +471,6 @@ class ForkServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _setup_zygote(parent_pid: int):
-    def setup() -> None:  # between fork and exec of the zygote
-        die_with_parent(parent_pid)
-
-    return setup
 
 
 if __name__ == "__main__":
