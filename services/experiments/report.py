@@ -135,7 +135,7 @@ def group_stats(rows: Iterable[Mapping]) -> dict[tuple[str, int | None], Stats]:
         groups.setdefault((r["framework"], r.get("budget_cells")), []).append(r)
     out = {}
     for key, rs in groups.items():
-        fin = [r for r in rs if r["status"] != "failed" and r.get("total_cost") is not None]
+        fin = [r for r in rs if _finished(r)]
         n_seek = max((len(r.get("seeker_costs") or []) for r in fin), default=0)
         seekers = [_mean_sd([r["seeker_costs"][k] for r in fin if len(r.get("seeker_costs") or []) > k])
                    for k in range(n_seek)]
@@ -145,6 +145,11 @@ def group_stats(rows: Iterable[Mapping]) -> dict[tuple[str, int | None], Stats]:
                          _mean_sd([float(r["cells_sent"]) for r in fin]), seekers,
                          _mean_sd([float(paper_data(r)) for r in fin]))
     return out
+
+
+def _finished(row: Mapping) -> bool:
+    """A run with numbers (not failed); unreached runs count, as the tables say."""
+    return row["status"] != "failed" and row.get("total_cost") is not None
 
 
 def paper_data(row: Mapping) -> float:
@@ -552,11 +557,10 @@ def paired_ratio_se(fi_rows: Sequence[Mapping], milp_rows: Sequence[Mapping], bu
     """Standard error of mean(MILP₁ cost) / mean(FI₁ cost) at ``budget``, paired by trial team (delta method:
     the s.d. of m_i - R·f_i over the trials both finished, / sqrt(n) / mean(f)); None under two pairs."""
     fi = {r["trial"]: float(r["total_cost"]) for r in fi_rows
-          if r["framework"] == "fi1" and r.get("trial") is not None and r["status"] != "failed"
-          and r.get("total_cost") is not None}
+          if r["framework"] == "fi1" and r.get("trial") is not None and _finished(r)}
     ml = {r["trial"]: float(r["total_cost"]) for r in milp_rows
           if r["framework"] == "milp1" and r.get("budget_cells") == budget and r.get("trial") is not None
-          and r["status"] != "failed" and r.get("total_cost") is not None}
+          and _finished(r)}
     trials = sorted(set(fi) & set(ml))
     if len(trials) < 2:
         return None
@@ -614,12 +618,12 @@ def goal_reading(pts: Mapping, budget: int, se: float | None) -> str:
     return "; ".join(parts) + "."
 
 
-def draw_profiles(pairs: Sequence[tuple[str, Sequence[Mapping], Sequence[Mapping]]], path: str | Path) -> Path:
-    """One panel per map: MILP₁'s mean cost / FI₁'s against its mean bits / FI₁'s (the paper's count),
-    one star per B, under the paper profile and the beyond profile; the issue's goal box dashed."""
-    fig, axes = plt.subplots(1, max(1, len(pairs)), figsize=(5.0 * max(1, len(pairs)), 4.4), squeeze=False)
-    for ax, (name, prows, brows) in zip(axes[0], pairs):
-        pts = profile_points(prows, brows)
+def draw_profiles(points: Mapping[str, Mapping], path: str | Path) -> Path:
+    """One panel per map (``points``: map name -> :func:`profile_points`): MILP₁'s mean cost / FI₁'s against
+    its mean bits / FI₁'s (the paper's count), one star per B, under the paper profile and the beyond
+    profile; the issue's goal box dashed."""
+    fig, axes = plt.subplots(1, max(1, len(points)), figsize=(5.0 * max(1, len(points)), 4.4), squeeze=False)
+    for ax, (name, pts) in zip(axes[0], points.items()):
         for key, colour, label in (("paper", "limegreen", "MILP₁, paper profile"),
                                    ("beyond", "tab:purple", "MILP₁, beyond profile")):
             ps = pts[key]
@@ -655,7 +659,8 @@ def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_
     pairs = [(b.name, by_name[b.name].rows, b.rows) for b in beyond if b.name in by_name]
     if not pairs:
         return []
-    png = draw_profiles(pairs, out_dir / "profiles.png")
+    points = {name: profile_points(prows, brows) for name, prows, brows in pairs}
+    png = draw_profiles(points, out_dir / "profiles.png")
     ext = ", ".join(f"`{k}: {v}`" for k, v in PROFILES["beyond"].items())
     lines = ["## Beyond the paper: the paper profile against the beyond profile", "",
              f"`--profile beyond` = {ext} on top of each config's parameters (docs/decisions.md, \"Beyond the "
@@ -667,7 +672,7 @@ def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_
             "MILP₁ bits / FI₁ as sent", "MILP₁ bits / FI₁ paper's count", "goal (≤ 1.02×, ≤ 5 %)"]
     body, verdicts = [], []
     for name, prows, brows in pairs:
-        pts = profile_points(prows, brows)
+        pts = points[name]
         fi = pts["fi1"]
         b0 = next((r["bits_sent"] // r["cells_sent"] for r in prows if r.get("cells_sent")), None)
         tb = by_name[name].table_budget
@@ -701,8 +706,7 @@ def profile_section(maps: Sequence[MapResult], beyond: Sequence[MapResult], out_
             s += " Reading: " + reading
         lines.append(s)
     across = []
-    for name, prows, brows in pairs:
-        pts = profile_points(prows, brows)
+    for name, pts in points.items():
         pp, bb = {q[0]: q for q in pts["paper"]}, {q[0]: q for q in pts["beyond"]}
         common = sorted(set(pp) & set(bb))
         if common:
