@@ -23,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-PAPER_TOTAL = 6637.6 / 1979.0  # 3.35
-PAPER_SEEKERS = (1060.1 / 917.7, 2599.7 / 426.5, 2977.8 / 634.8)  # 1.16, 6.10, 4.69
+from services.experiments.paper_tables import PAPER, PAPER_SEEKER_COSTS
+
+PAPER_TOTAL = PAPER["ui"][0] / PAPER["fi1"][0]  # 3.35
+PAPER_SEEKERS = tuple(u / f for u, f in zip(PAPER_SEEKER_COSTS["ui"], PAPER_SEEKER_COSTS["fi1"]))  # 1.16, 6.10, 4.69
 TOTAL_TOLERANCE = 0.20
 """The total UI/FI₁ ratio must lie within ±20 % of the paper's 3.35."""
 TRAPPED_MIN = 2.5

@@ -21,15 +21,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from services.experiments.paper_tables import PAPER  # noqa: E402  (the paper's Tables 1-2)
+
 LABELS = {"ui": "UI", "fi0": "FI₀", "fi1": "FI₁", "milp0": "MILP₀", "milp1": "MILP₁"}
 BASE_FIELDS = ["map", "framework", "budget_cells", "trial", "seed", "status", "error", "total_cost",
                "cells_sent", "bits_sent", "wire_bytes", "all_reached", "steps", "wall_s", "cells_sent_paper"]
 INT_FIELDS = {"budget_cells", "trial", "seed", "cells_sent", "bits_sent", "wire_bytes", "steps", "cells_sent_paper"}
 FLOAT_FIELDS = {"total_cost", "wall_s"}
 
-# The paper's Tables 1-2: one run of the Figure 8 team on its 32x32 terrain, B = 27.
-PAPER = {"ui": (6637.6, 0), "fi1": (1979.0, 9996), "milp1": (1957.3, 1041),
-         "fi0": (2038.0, 9114), "milp0": (2155.5, 925)}
 
 
 # --- rows ----------------------------------------------------------------------
