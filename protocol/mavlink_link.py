@@ -85,6 +85,18 @@ def clock_signing(key: bytes, clock: Callable[[], float], offset_s: float = 0.0,
     return SigningConfig(bytes(key), link_id, lambda: timestamp_from_seconds(max(0.0, clock() + offset_s)))
 
 
+def monotonic_signing_offset() -> float:
+    """:func:`signing_offset` of this process's monotonic clock, read now (once per process or link):
+    what a process passes as ``signing_offset_s``, so its timestamps follow ``time.monotonic``."""
+    return signing_offset(time.time(), time.monotonic())
+
+
+def monotonic_signing(key: bytes, link_id: int = 0) -> SigningConfig:
+    """A process's signing: timestamps from its monotonic clock shifted once to the signing epoch, so a
+    restarted process is newer than its predecessor and within every receiver's 60 s bounds."""
+    return clock_signing(key, time.monotonic, monotonic_signing_offset(), link_id)
+
+
 Tap = Callable[[str, bytes], None]
 """``tap(direction, frame)``: ``"out"`` for frames to the vehicle, ``"in"`` for frames from it."""
 

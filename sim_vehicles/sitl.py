@@ -54,14 +54,14 @@ def make_framer(vehicle, signing_key_file: str | None = None, *, gcs: bool = Fal
     ``dialect_out``)."""
     import os
 
-    from protocol.mavlink_link import signing_offset
+    from protocol.mavlink_link import monotonic_signing_offset
     from protocol.signing import load_signing_key
     from sim_vehicles.vehicle import VehicleFramer
 
     key = load_signing_key(os.environ, signing_key_file)
     if key is None:
         return VehicleFramer(vehicle, gcs=gcs, dialect_out=dialect_out)
-    return VehicleFramer(vehicle, signing_key=key, signing_offset_s=signing_offset(time.time(), time.monotonic()),
+    return VehicleFramer(vehicle, signing_key=key, signing_offset_s=monotonic_signing_offset(),
                          gcs=gcs, dialect_out=dialect_out)
 
 

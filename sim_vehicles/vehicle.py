@@ -1324,7 +1324,7 @@ class VehicleFramer:
     timestamps follow the passed-in ``now``: ``now + signing_offset_s``
     seconds since the MAVLink signing epoch (2015-01-01 UTC), so a process
     whose ``now`` is ``time.monotonic()`` passes
-    ``protocol.mavlink_link.signing_offset(time.time(), time.monotonic())``.
+    ``protocol.mavlink_link.monotonic_signing_offset()``.
     """
 
     def __init__(self, vehicle: SimVehicle, *, signing_key: bytes | None = None, signing_link_id: int = 0,

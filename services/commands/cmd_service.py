@@ -46,15 +46,14 @@ def _signing(args: argparse.Namespace):
     signing epoch, so a restarted process's frames are newer than its predecessor's (a counter from
     1 would be refused as replays) and stay within the receivers' 60 s "not from the future" bound."""
     import os
-    import time
 
-    from protocol.mavlink_link import clock_signing, signing_offset
+    from protocol.mavlink_link import monotonic_signing
     from protocol.signing import load_signing_key
 
     key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
     if key is None:
         return None
-    return clock_signing(key, time.monotonic, signing_offset(time.time(), time.monotonic()))
+    return monotonic_signing(key)
 
 
 def _vehicle_tap(bus, run: str, agent: int):
@@ -74,16 +73,15 @@ def _vehicle_tap(bus, run: str, agent: int):
 def _link(args: argparse.Namespace, spec, agent: int, tap=None):
     """The vehicle link of ``agent`` (0 = the UAV, k = UGV k); MAVLink 2 signed when a key is configured."""
     import os
-    import time
 
     from protocol.ids import agent_sysid
-    from protocol.mavlink_link import MavlinkVehicleLink, signing_offset
+    from protocol.mavlink_link import MavlinkVehicleLink, monotonic_signing_offset
     from protocol.signing import load_signing_key
     from sim_vehicles.sitl import DEFAULT_HOME, parse_home, scenario_cell_frame
 
     key = load_signing_key(os.environ, getattr(args, "signing_key_file", None))
     signing = {} if key is None else {"signing_key": key,
-                                      "signing_offset_s": signing_offset(time.time(), time.monotonic())}
+                                      "signing_offset_s": monotonic_signing_offset()}
     home = DEFAULT_HOME if args.home is None else parse_home(args.home)
     frame = scenario_cell_frame(spec.sc, home)
     if args.vehicle == "inprocess":

@@ -133,9 +133,9 @@ def _signing(key: bytes | None, link_id: int = 0) -> SigningConfig | None:
     epoch, so timestamps are wall-clock-like and within every receiver's 60 s bounds."""
     if key is None:
         return None
-    from protocol.mavlink_link import clock_signing, signing_offset
+    from protocol.mavlink_link import monotonic_signing
 
-    return clock_signing(key, time.monotonic, signing_offset(time.time(), time.monotonic()), link_id)
+    return monotonic_signing(key, link_id)
 
 
 def _spec(opts: AgentOptions) -> RunSpec:
@@ -154,7 +154,7 @@ class _VehicleServer:
     """The agent under test's vehicle: a lockstep SimVehicle on udpin:127.0.0.1:0, served from a thread."""
 
     def __init__(self, spec: RunSpec, agent: int, key: bytes | None) -> None:
-        from protocol.mavlink_link import signing_offset
+        from protocol.mavlink_link import monotonic_signing_offset
         from protocol.udp import UdpEndpoint
         from sim_vehicles.sitl import DEFAULT_HOME, scenario_cell_frame
         from sim_vehicles.vehicle import SimVehicle, VehicleFramer
@@ -168,7 +168,7 @@ class _VehicleServer:
                                   p.n_h if agent == SUPPORTER_AGENT else p.n_s, self.frame, phi_max=p.phi_max,
                                   lockstep=True)
         kw = {} if key is None else {"signing_key": key,
-                                     "signing_offset_s": signing_offset(time.time(), time.monotonic())}
+                                     "signing_offset_s": monotonic_signing_offset()}
         self.framer = VehicleFramer(self.vehicle, **kw)
         self.ep = UdpEndpoint("udpin:127.0.0.1:0")
         self.url = f"udpout:127.0.0.1:{self.ep.local_port}"
@@ -321,7 +321,7 @@ def _execute(run: _Run, play: RunSpec) -> None:
 
 
 def _inprocess_link(spec: RunSpec, agent: int, key: bytes | None):
-    from protocol.mavlink_link import signing_offset
+    from protocol.mavlink_link import monotonic_signing_offset
     from sim_vehicles.links import InProcessVehicleLink
     from sim_vehicles.sitl import DEFAULT_HOME, scenario_cell_frame
     from sim_vehicles.vehicle import SimVehicle
@@ -332,7 +332,7 @@ def _inprocess_link(spec: RunSpec, agent: int, key: bytes | None):
     v = SimVehicle("uav" if agent == SUPPORTER_AGENT else "ugv", agent_sysid(agent), World(spec.sc.occ, p.phi_obs),
                    tuple(start), p.n_h if agent == SUPPORTER_AGENT else p.n_s, scenario_cell_frame(spec.sc, DEFAULT_HOME),
                    phi_max=p.phi_max)
-    kw = {} if key is None else {"signing_key": key, "signing_offset_s": signing_offset(time.time(), time.monotonic())}
+    kw = {} if key is None else {"signing_key": key, "signing_offset_s": monotonic_signing_offset()}
     return InProcessVehicleLink(v, **kw)
 
 
