@@ -32,9 +32,9 @@ RUN_ELSEWHERE = {
     "flysend sitl uav --config configs/terrain32.yaml --gcs udpout:127.0.0.1:14550": "tests/test_sitl_px4.py",
     "flysend sitl uav --config configs/terrain32.yaml --gcs udpout:127.0.0.1:14550 --speedup 5":
         "tests/test_sitl_px4.py",
-    "flysend sitl uav --config configs/terrain32.yaml --gcs udpout:127.0.0.1:14550 --speedup 5 &":
+    "flysend sitl uav --config configs/terrain32.yaml --gcs udpout:127.0.0.1:${GCS_PORT:-14550} --speedup 5 &":
         "tests/test_conformance_readme.py",
-    "flysend conformance vehicle udpin:127.0.0.1:14550 --json out/conformance/vehicle.json "
+    "flysend conformance vehicle udpin:127.0.0.1:${GCS_PORT:-14550} --json out/conformance/vehicle.json "
     "--junit out/conformance/vehicle.xml": "tests/test_conformance_readme.py",
     'flysend conformance agent --role seeker --cmd "{python} tests/minimal_seeker/seeker.py {run_file}" '
     "--json out/conformance/agent.json": "tests/test_conformance_readme.py",
